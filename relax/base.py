@@ -74,6 +74,17 @@ class SetFunction(ABC):
         """
         return self._gains(as_point(x, self._n, "x"))
 
+    def gains_at(self, x: Any, index: torch.Tensor) -> torch.Tensor:
+        """``gains(x)`` at the elements ``index`` only: ``(..., n), (..., r) -> (..., r)``.
+
+        Lazy greedy asks for one element per row; functions with a cheaper local formula
+        override ``_gains_at``.
+        """
+        x = as_point(x, self._n, "x")
+        if not isinstance(index, torch.Tensor) or index.dtype != torch.int64:
+            raise TypeError("index: expected an int64 tensor of element indices")
+        return self._gains_at(x, index)
+
     def lp_relaxation(self, x: Any) -> tuple[Any, list[Any]]:
         """``(cvxpy expression, constraints)``: a piecewise-linear concave relaxation of f."""
         raise NotSupportedError(
@@ -117,6 +128,9 @@ class SetFunction(ABC):
         raised = torch.where(eye, torch.ones((), dtype=x.dtype, device=x.device),
                              x.unsqueeze(-2))
         return self._multilinear(raised) - self._multilinear(x).unsqueeze(-1)
+
+    def _gains_at(self, x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        return self._gains(x).gather(-1, index)
 
     def _cast(self, key: str, data: torch.Tensor, like: torch.Tensor,
               floating: bool = True) -> torch.Tensor:

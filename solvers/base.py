@@ -1,0 +1,96 @@
+"""The one interface every solver shares: ``x = solver(w)``.
+
+A solver is a ``torch.nn.Module`` built from a :class:`~solvers.problem.Problem` and typed
+options. ``forward`` takes costs ``w`` of shape ``(..., n)`` and returns decisions of the
+same shape, dtype and device: 0/1 masks for discrete solvers (``differentiable = False``,
+no gradient), points of ``[0, 1]^n`` with ``sum <= k`` for differentiable ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from solvers.options import NoOptions, make_generator, parse_options
+from solvers.problem import Problem
+
+__all__ = ["Solver", "SolverError"]
+
+
+class SolverError(RuntimeError):
+    """An inner optimizer failed (infeasible, inaccurate, iteration limit, exception).
+
+    Attributes:
+        status: the optimizer's status string.
+        rows: batch rows (flat indices) that failed, or ``None`` if unknown.
+    """
+
+    def __init__(self, message: str, status: str = "error", rows: list[int] | None = None
+                 ) -> None:
+        super().__init__(message)
+        self.status = status
+        self.rows = rows
+
+
+class Solver(nn.Module):
+    """Base class: validates ``w``, dispatches to ``_solve``, casts back to ``w``'s dtype.
+
+    Subclasses set ``name``, ``description``, ``differentiable`` and ``Options`` (a frozen
+    dataclass), and implement ``_solve(w)`` on validated costs. Half-precision costs are
+    solved in float32: greedy comparisons and softmaxes need the mantissa.
+    """
+
+    name: ClassVar[str] = ""
+    description: ClassVar[str] = ""
+    differentiable: ClassVar[bool] = False
+    Options: ClassVar[type] = NoOptions
+
+    def __init__(self, problem: Problem, **options: Any) -> None:
+        super().__init__()
+        if not isinstance(problem, Problem):
+            raise TypeError(f"problem: expected a solvers.Problem, got {type(problem).__name__}")
+        self.problem = problem
+        self.options = parse_options(self.Options, options, self.name or type(self).__name__)
+        self._generators: dict[str, torch.Generator] = {}
+
+    def forward(self, w: torch.Tensor) -> torch.Tensor:
+        """Decide for costs ``w`` of shape ``(..., n)``; returns ``(..., n)``."""
+        w = self.problem.check_costs(w)
+        work = w.float() if torch.finfo(w.dtype).bits < 32 else w
+        x = self._solve(work)
+        return x.to(w.dtype)
+
+    def _solve(self, w: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def generator(self, device: torch.device) -> torch.Generator:
+        """The solver's random generator for ``device``, from the ``seed`` option.
+
+        An int seed (or ``None``) gets one generator per device, created on first use and
+        advanced by every call; a ``torch.Generator`` passed as ``seed`` is used as is (its
+        samples are moved to the costs' device).
+        """
+        seed = getattr(self.options, "seed", None)
+        if isinstance(seed, torch.Generator):
+            return seed
+        key = str(device)
+        if key not in self._generators:
+            self._generators[key] = make_generator(seed, device)
+        return self._generators[key]
+
+    def random(self, shape: tuple[int, ...], like: torch.Tensor, kind: str = "uniform"
+               ) -> torch.Tensor:
+        """Uniform or standard-normal samples from the solver's generator, on ``like``."""
+        gen = self.generator(like.device)
+        sampler = torch.rand if kind == "uniform" else torch.randn
+        out = sampler(shape, generator=gen, device=gen.device, dtype=like.dtype)
+        return out.to(like.device)
+
+    def extra_repr(self) -> str:
+        opts = ", ".join(f"{f.name}={getattr(self.options, f.name)!r}"
+                         for f in dataclasses.fields(self.options))
+        return f"n={self.problem.n}, k={self.problem.k}, lam={self.problem.lam:g}" + (
+            f", {opts}" if opts else "")
