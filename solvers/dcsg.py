@@ -58,7 +58,7 @@ class DifferentiableCSG(Solver):
 
     @dataclasses.dataclass(frozen=True)
     class Options:
-        tau: float = 0.5
+        tau: float = 0.1
         noise: bool | None = None
         hard: bool = False
         seed: int | torch.Generator | None = None

@@ -1,0 +1,266 @@
+"""D-CSG against the seed's definition, CSG, gradcheck and the seed's comparison."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+from relax import MonteCarlo, ProbabilisticCoverage, TabularFunction, WeightedCoverage
+from solvers import Problem, make
+from solvers.dcsg import gumbel_noise
+
+F64 = torch.float64
+
+
+def coverage_instance(rng: np.random.Generator, n: int = 15, m: int = 60, k: int = 5,
+                      lam: float = 1.0, density: float = 0.15) -> tuple[Problem, torch.Tensor]:
+    """Random weighted coverage with costs a random fraction of each singleton value."""
+    A = rng.random((n, m)) < density
+    a = rng.uniform(0.5, 1.5, m)
+    f = WeightedCoverage(A, a)
+    single = f.gains(torch.zeros(n, dtype=F64))
+    w = torch.from_numpy(rng.uniform(0.2, 0.8, n)) * single + 0.05
+    return Problem(f, k=k, lam=lam), w
+
+
+def csg_trajectory(problem: Problem, w: np.ndarray) -> tuple[set[int], float]:
+    """Plain-loop CSG from f.value; returns the set and the smallest top-two gap seen."""
+    n, lam = problem.n, problem.lam
+    value = lambda S: float(problem.f.value(torch.tensor(  # noqa: E731
+        [1.0 if i in S else 0.0 for i in range(n)], dtype=F64)))
+    S: set[int] = set()
+    min_gap = np.inf
+    for _ in range(min(problem.k, n)):
+        base = value(S)
+        scores = [(value(S | {e}) - base - 2 * lam * w[e], e) for e in range(n) if e not in S]
+        options = sorted([s for s, _ in scores] + [0.0], reverse=True)
+        min_gap = min(min_gap, options[0] - options[1])
+        best, e = max(scores, key=lambda t: (t[0], -t[1]))
+        if best <= 0:
+            break
+        S.add(e)
+    return S, min_gap
+
+
+def test_low_temperature_reproduces_csg_on_500_instances() -> None:
+    rng = np.random.default_rng(1)
+    agree_clear = total_clear = agree_all = 0
+    trials = 500
+    for t in range(trials):
+        lam = [0.0, 0.5, 1.0, 3.0][t % 4]
+        problem, w = coverage_instance(rng, n=8, m=30, k=int(rng.integers(1, 6)), lam=lam)
+        S, gap = csg_trajectory(problem, w.numpy())
+        x = make("dcsg", problem, tau=1e-3, noise=False)(w)
+        chosen = set(torch.nonzero(x >= 0.5).flatten().tolist())
+        agree_all += chosen == S
+        if gap > 1e-2:
+            total_clear += 1
+            agree_clear += chosen == S
+            assert chosen == S, (t, chosen, S)
+    assert total_clear >= 0.8 * trials
+    assert agree_all >= 0.95 * trials
+
+
+def test_zero_temperature_limit_matches_csg_on_a_batch() -> None:
+    rng = np.random.default_rng(2)
+    problem, w = coverage_instance(rng)
+    W = w * torch.from_numpy(rng.uniform(0.5, 1.5, (64, problem.n)))
+    x = make("dcsg", problem, tau=1e-4, noise=False)(W)
+    csg = make("csg", problem)(W)
+    assert torch.isfinite(x).all()
+    close = ((x >= 0.5).to(F64) == csg).all(-1).double().mean()
+    assert close >= 0.95
+
+
+def test_definition_by_hand_on_the_seed_table() -> None:
+    # One explicit unrolled step against softmax arithmetic written out.
+    f = TabularFunction.seed_example()
+    problem = Problem(f, k=2, lam=1.0)
+    w = torch.tensor([2.0, 3.0, 1.0], dtype=F64)
+    tau = 4.0
+    s = torch.zeros(3, dtype=F64)
+    for _ in range(2):
+        S = [i for i in range(3)]
+        gains = []
+        for j in S:
+            up = s.clone()
+            up[j] = 1.0
+            gains.append(float(f.multilinear(up) - f.multilinear(s)) - 2 * w[j] * (1 - s[j]))
+        logits = torch.tensor([*gains, 0.0], dtype=F64) / tau
+        p = torch.exp(logits - logits.max())
+        p = p / p.sum()
+        s = s + p[:3] * (1 - s)
+    x = make("dcsg", problem, tau=tau, noise=False)(w)
+    torch.testing.assert_close(x, s, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["coverage", "probabilistic", "tabular"])
+def test_gradcheck_float64_tau_one(kind: str) -> None:
+    rng = np.random.default_rng(3)
+    n = 5
+    if kind == "coverage":
+        f = WeightedCoverage(rng.random((n, 12)) < 0.4, rng.uniform(0.5, 1.5, 12))
+    elif kind == "probabilistic":
+        P = rng.random((n, 10)) * (rng.random((n, 10)) < 0.6)
+        P[0, 0] = 1.0
+        f = ProbabilisticCoverage(P)
+    else:
+        vals = [np.sqrt(sum(1.0 + i for i in range(n) if b >> i & 1)) for b in range(1 << n)]
+        f = TabularFunction(vals)
+    problem = Problem(f, k=3, lam=0.7)
+    w = torch.from_numpy(rng.uniform(0.1, 1.0, (2, n))).requires_grad_()
+    solver = make("dcsg", problem, tau=1.0, noise=False)
+    assert torch.autograd.gradcheck(solver, (w,))
+
+
+def test_noise_reproducible_with_seed_and_generator() -> None:
+    rng = np.random.default_rng(4)
+    problem, w = coverage_instance(rng)
+    W = w.repeat(4, 1)
+
+    def run(**opts: object) -> tuple[torch.Tensor, torch.Tensor]:
+        wr = W.clone().requires_grad_()
+        x = make("dcsg", problem, tau=0.5, **opts).train()(wr)
+        (x * torch.arange(problem.n, dtype=F64)).sum().backward()
+        return x.detach(), wr.grad
+
+    x1, g1 = run(seed=7)
+    x2, g2 = run(seed=7)
+    assert torch.equal(x1, x2) and torch.equal(g1, g2)
+    x3, g3 = run(seed=torch.Generator().manual_seed(11))
+    x4, g4 = run(seed=torch.Generator().manual_seed(11))
+    assert torch.equal(x3, x4) and torch.equal(g3, g4)
+    x5, _ = run(seed=8)
+    assert not torch.equal(x1, x5)
+    # Rows of one batch get independent noise.
+    assert not torch.equal(x1[0], x1[1])
+
+
+def test_noise_follows_train_and_eval_mode() -> None:
+    rng = np.random.default_rng(5)
+    problem, w = coverage_instance(rng)
+    solver = make("dcsg", problem, tau=0.5, seed=0)
+    solver.eval()
+    a, b = solver(w), solver(w)
+    assert torch.equal(a, b)
+    solver.train()
+    c, d = solver(w), solver(w)
+    assert not torch.equal(c, d)
+    forced = make("dcsg", problem, tau=0.5, noise=True, seed=0).eval()
+    assert not torch.equal(forced(w), forced(w))
+    quiet = make("dcsg", problem, tau=0.5, noise=False).train()
+    assert torch.equal(quiet(w), a)
+
+
+def test_gradient_sign_own_cost_lowers_own_output() -> None:
+    rng = np.random.default_rng(6)
+    diag = []
+    for _ in range(100):
+        problem, w = coverage_instance(rng, n=10, m=40)
+        w = w.clone().requires_grad_()
+        x = make("dcsg", problem, tau=0.5, noise=False)(w)
+        selected = torch.nonzero(x.detach() >= 0.5).flatten()
+        jac = torch.autograd.functional.jacobian(
+            lambda v, p=problem: make("dcsg", p, tau=0.5, noise=False)(v), w.detach())
+        diag.extend(jac.diagonal()[selected].tolist())
+    assert len(diag) > 50
+    assert np.mean(diag) < 0
+    assert np.mean(np.asarray(diag) <= 1e-12) > 0.9
+
+
+def test_seed_algorithm_comparison_dcsg_close_to_csg() -> None:
+    """The seed's E1: relaxed(D-CSG)/value(CSG) at the default tau in eval mode."""
+    rng = np.random.default_rng(7)
+    ratios = []
+    for _ in range(200):
+        problem, w = coverage_instance(rng)
+        csg = problem.value(make("csg", problem)(w), w)
+        if csg <= 0:
+            continue
+        x = make("dcsg", problem).eval()(w)
+        ratios.append(float(problem.relaxed(x, w) / csg))
+    assert len(ratios) >= 190
+    assert np.mean(ratios) >= 0.97
+
+
+def test_hard_mode_is_binary_forward_and_soft_backward() -> None:
+    rng = np.random.default_rng(8)
+    problem, w = coverage_instance(rng)
+    w = w.clone().requires_grad_()
+    x = make("dcsg", problem, tau=0.5, hard=True, noise=False)(w)
+    assert set(x.detach().unique().tolist()) <= {0.0, 1.0}
+    assert torch.equal(x.detach(), make("csg", problem)(w.detach()))
+    (-problem.relaxed(x, w)).backward()
+    assert torch.isfinite(w.grad).all() and w.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("tau", [1e-4, 1e-2, 10.0])
+def test_finite_outputs_and_gradients_down_to_tiny_tau(tau: float) -> None:
+    rng = np.random.default_rng(9)
+    problem, w = coverage_instance(rng)
+    W = (w * torch.from_numpy(rng.uniform(0.5, 1.5, (16, problem.n)))).requires_grad_()
+    for noise in (False, True):
+        x = make("dcsg", problem, tau=tau, noise=noise, seed=0)(W)
+        assert torch.isfinite(x).all()
+        grad, = torch.autograd.grad(-problem.relaxed(x, W).sum(), W)
+        assert torch.isfinite(grad).all()
+        assert (x >= 0).all() and (x <= 1 + 1e-9).all() and (x.sum(-1) <= problem.k + 1e-9).all()
+
+
+def test_gumbel_noise_finite_at_exact_zero_and_one() -> None:
+    for dtype in (torch.float16, torch.bfloat16, torch.float32, F64):
+        g = gumbel_noise(torch.tensor([0.0, 1.0, 0.5], dtype=dtype))
+        assert torch.isfinite(g).all(), dtype
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32])
+def test_low_precision_inputs(dtype: torch.dtype) -> None:
+    rng = np.random.default_rng(10)
+    problem, w = coverage_instance(rng)
+    x = make("dcsg", problem, tau=0.1, noise=False)(w.to(dtype))
+    assert x.dtype == dtype and torch.isfinite(x).all()
+    # Same (rounded) costs in float64: what is left is float32 compute + output rounding.
+    ref = make("dcsg", problem, tau=0.1, noise=False)(w.to(dtype).double())
+    torch.testing.assert_close(x.double(), ref, atol=1e-2, rtol=0)
+
+
+def test_batched_equals_per_row() -> None:
+    rng = np.random.default_rng(11)
+    problem, w = coverage_instance(rng)
+    W = w * torch.from_numpy(rng.uniform(0.5, 1.5, (2, 3, problem.n)))
+    solver = make("dcsg", problem, tau=0.3, noise=False)
+    out = solver(W)
+    for i, j in itertools.product(range(2), range(3)):
+        torch.testing.assert_close(out[i, j], solver(W[i, j]), rtol=1e-12, atol=1e-12)
+
+
+def test_works_through_monte_carlo_gains() -> None:
+    rng = np.random.default_rng(12)
+    base, w = coverage_instance(rng, n=6, m=20, k=3)
+    mc = MonteCarlo(base.f, samples=4000, generator=0)
+    problem = Problem(mc, k=3, lam=1.0)
+    wr = w.clone().requires_grad_()
+    x = make("dcsg", problem, tau=1.0, noise=False)(wr)
+    exact = make("dcsg", base, tau=1.0, noise=False)(w)
+    assert torch.isfinite(x).all()
+    torch.testing.assert_close(x.detach(), exact, atol=0.05, rtol=0)
+    (-problem.relaxed(x, wr)).backward()
+    assert torch.isfinite(wr.grad).all()
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf")])
+def test_bad_tau_is_a_value_error(bad: float) -> None:
+    problem, _ = coverage_instance(np.random.default_rng(0))
+    with pytest.raises(ValueError, match="tau"):
+        make("dcsg", problem, tau=bad)
+
+
+def test_nan_costs_are_a_value_error() -> None:
+    problem, w = coverage_instance(np.random.default_rng(0))
+    w = w.clone()
+    w[3] = float("nan")
+    with pytest.raises(ValueError, match="w"):
+        make("dcsg", problem)(w)
