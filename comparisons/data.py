@@ -1,0 +1,129 @@
+"""Contexts, a nonlinear ground-truth cost map, and train/validation/test splits.
+
+Contexts ``z ~ N(0, I_d)``. The cost of route ``j`` follows the polynomial generator of
+the predict-then-optimize literature (Elmachtoub and Grigas, "Smart predict, then
+optimize", 2022; PyEPO's shortest-path data):
+
+    c_j(z) = [ ((B z)_j / sqrt(d) + 3)^degree / 3.5^degree + 1 ] * eps_j,
+    eps_j ~ U[1 - noise, 1 + noise],  B in {0, 1}^{n x d} Bernoulli(1/2),
+
+and the cost handed to the decision is ``w_j = alpha * v_j * c_j / E[c_j]`` with ``v_j``
+route ``j``'s own value ``f({j})``. ``alpha`` is calibrated by bisection so that CSG on
+true costs picks ``(1 + k) / 2`` routes on average: costs are then comparable to values,
+and the context decides which routes are worth their cost.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from relax.validation import check_positive_int, check_real
+from solvers import Problem, make
+
+__all__ = ["CostMap", "Dataset", "Split", "make_cost_map", "make_dataset", "selection_sizes"]
+
+
+@dataclass(frozen=True)
+class CostMap:
+    """The ground-truth map ``z -> w``; ``mean(z)`` is noiseless, ``sample`` adds noise."""
+
+    B: np.ndarray  # (n, d)
+    degree: int
+    noise: float
+    scale: np.ndarray  # (n,) alpha * v_j / E[c_j]
+    alpha: float
+
+    @property
+    def d(self) -> int:
+        """Context dimension."""
+        return self.B.shape[1]
+
+    def _base(self, z: np.ndarray) -> np.ndarray:
+        lin = z @ self.B.T / np.sqrt(self.d)
+        return (lin + 3.0) ** self.degree / 3.5**self.degree + 1.0
+
+    def mean(self, z: np.ndarray) -> np.ndarray:
+        """Noiseless costs ``(N, n)`` for contexts ``(N, d)``."""
+        return self._base(z) * self.scale
+
+    def sample(self, z: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Noisy costs: the mean times ``U[1 - noise, 1 + noise]`` per entry."""
+        eps = rng.uniform(1 - self.noise, 1 + self.noise, size=(z.shape[0], self.B.shape[0]))
+        return self.mean(z) * eps
+
+
+def selection_sizes(problem: Problem, w: torch.Tensor) -> np.ndarray:
+    """How many routes CSG picks on each row of ``w``: ``(N,)`` ints."""
+    return make("csg", problem)(w).sum(-1).round().to(torch.int64).cpu().numpy()
+
+
+def make_cost_map(problem: Problem, d: int = 6, degree: int = 4, noise: float = 0.5,
+                  seed: int = 0, calibration_samples: int = 1000) -> CostMap:
+    """Draw ``B`` and calibrate ``alpha`` against ``problem`` (reproducible by ``seed``)."""
+    d = check_positive_int(d, "d")
+    degree = check_positive_int(degree, "degree")
+    noise = check_real(noise, "noise", minimum=0.0)
+    if noise >= 1:
+        raise ValueError(f"noise: the half-width must be in [0, 1), got {noise}")
+    rng = np.random.default_rng(seed)
+    n = problem.n
+    B = (rng.random((n, d)) < 0.5).astype(np.float64)
+    z = rng.standard_normal((calibration_samples, d))
+    eps = rng.uniform(1 - noise, 1 + noise, size=(calibration_samples, n))
+    base = CostMap(B, degree, noise, np.ones(n), 1.0)._base(z)
+    value = problem.f.gains(torch.zeros(n, dtype=torch.float64)).numpy()
+    unit = value / base.mean(0)
+    target = (1 + min(problem.k, n)) / 2
+
+    def mean_picks(alpha: float) -> float:
+        w = torch.from_numpy(alpha * base * unit * eps)
+        return float(selection_sizes(problem, w).mean())
+
+    lo, hi = 1e-4, 1.0
+    while mean_picks(hi) > target and hi < 1e6:
+        hi *= 2
+    for _ in range(20):  # bisection on a log scale: picks fall as alpha grows
+        mid = np.sqrt(lo * hi)
+        lo, hi = (mid, hi) if mean_picks(mid) > target else (lo, mid)
+    alpha = float(np.sqrt(lo * hi))
+    return CostMap(B, degree, noise, alpha * unit, alpha)
+
+
+@dataclass(frozen=True)
+class Split:
+    """Contexts ``z`` (N, d) and true costs ``w`` (N, n)."""
+
+    z: torch.Tensor
+    w: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.z.shape[0]
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """Train, validation and test splits drawn from one cost map."""
+
+    train: Split
+    val: Split
+    test: Split
+    cost_map: CostMap
+
+
+def make_dataset(cost_map: CostMap, n_train: int, n_val: int = 200, n_test: int = 1000,
+                 seed: int = 0, dtype: torch.dtype = torch.float32) -> Dataset:
+    """Sample the three splits (reproducible by ``seed``; splits independent)."""
+    sizes = {"n_train": n_train, "n_val": n_val, "n_test": n_test}
+    for name, size in sizes.items():
+        check_positive_int(size, name)
+    rng = np.random.default_rng(seed)
+
+    def split(size: int) -> Split:
+        z = rng.standard_normal((size, cost_map.d))
+        w = cost_map.sample(z, rng)
+        return Split(torch.as_tensor(z, dtype=dtype), torch.as_tensor(w, dtype=dtype))
+
+    return Dataset(split(n_train), split(n_val), split(n_test), cost_map)

@@ -1,0 +1,48 @@
+"""Cost predictors ``h_theta: z -> w``, non-negative through a softplus output.
+
+``linear`` (d -> n), ``nn1`` (d -> 40 -> n) and ``nn2`` (d -> 40 -> 40 -> n), the seed's
+NN1 (6x40x15) and NN2 (6x40x40x15) sized to the context dimension ``d`` and the
+number of routes ``n``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from relax.validation import check_positive_int
+
+__all__ = ["MODELS", "make_model"]
+
+MODELS: dict[str, tuple[int, ...]] = {"linear": (), "nn1": (40,), "nn2": (40, 40)}
+
+
+def make_model(name: str, d: int, n: int, seed: int = 0, hidden: int | None = None
+               ) -> nn.Module:
+    """Build the predictor ``name`` with weights initialized from ``seed``.
+
+    Args:
+        name: ``"linear"``, ``"nn1"`` or ``"nn2"``.
+        d: context dimension; n: number of costs to predict.
+        seed: initialization seed (the global RNG is left untouched).
+        hidden: width of the hidden layers (default 40, as in the seed).
+    """
+    if name not in MODELS:
+        raise ValueError(f"model: expected one of {', '.join(MODELS)}, got {name!r}")
+    d, n = check_positive_int(d, "d"), check_positive_int(n, "n")
+    widths = [d, *((hidden or w) for w in MODELS[name]), n]
+    layers: list[nn.Module] = []
+    for i in range(len(widths) - 1):
+        layers.append(nn.Linear(widths[i], widths[i + 1]))
+        if i < len(widths) - 2:
+            layers.append(nn.ReLU())
+    layers.append(nn.Softplus())
+    model = nn.Sequential(*layers)
+    gen = torch.Generator().manual_seed(int(seed))
+    with torch.no_grad():
+        for layer in model:
+            if isinstance(layer, nn.Linear):
+                bound = 1 / layer.in_features**0.5  # PyTorch's default uniform init
+                layer.weight.uniform_(-bound, bound, generator=gen)
+                layer.bias.uniform_(-bound, bound, generator=gen)
+    return model

@@ -1,0 +1,169 @@
+"""Two-stage (MSE) and decision-oriented (DOL) training of a cost predictor.
+
+Two-stage: minimize ``||h_theta(z) - w||^2``. DOL: minimize the decision loss
+
+    L(theta) = -( F(x_hat) - lam * w.x_hat ),   x_hat = solver(h_theta(z)),
+
+the second term of the seed's loss ``g(x*(w), w) - g(x_hat, w)`` (the first does not
+depend on theta), optionally plus ``mse_weight * MSE``. Every epoch the validation
+regret (discrete CSG on predictions, scored with true costs) is measured and the
+best epoch's weights are kept (model selection by validation regret).
+
+Reference: the seed, Section "Problem Formulation" and Fig. 2; Wilder, Dilkina, Tambe,
+"Melding the data-decisions pipeline", AAAI 2019.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+from torch import nn
+
+from comparisons.data import Dataset
+from comparisons.metrics import regret
+from relax.validation import check_positive_int, check_real
+from solvers import Problem, Solver, make
+
+__all__ = ["History", "TrainingDivergedError", "predict", "train"]
+
+LOSSES = ("mse", "dol")
+
+
+class TrainingDivergedError(RuntimeError):
+    """The training loss or the predictions became NaN or infinite."""
+
+
+@dataclass
+class History:
+    """What happened during training (one entry per epoch where a list)."""
+
+    train_loss: list[float] = field(default_factory=list)
+    val_regret: list[float] = field(default_factory=list)
+    best_epoch: int = 0
+    best_val_regret: float = math.inf
+    train_seconds: float = 0.0
+    forward_ms: float = 0.0  # mean solver forward time per batch (DOL only)
+    backward_ms: float = 0.0  # mean backward time per batch
+    steps: int = 0
+
+    def as_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict."""
+        return asdict(self)
+
+
+@torch.no_grad()
+def predict(model: nn.Module, z: torch.Tensor) -> torch.Tensor:
+    """Predicted costs for contexts ``z`` in eval mode."""
+    was = model.training
+    model.eval()
+    out = model(z)
+    model.train(was)
+    return out
+
+
+def _check_finite(t: torch.Tensor, what: str, epoch: int) -> None:
+    if not bool(torch.isfinite(t).all()):
+        raise TrainingDivergedError(f"training diverged: {what} is NaN or infinite at epoch {epoch}; "
+                               "lower the learning rate or raise tau")
+
+
+def train(model: nn.Module, data: Dataset, problem: Problem, loss: str = "mse",
+          solver: str | Solver | None = None, *, epochs: int = 30, batch_size: int = 32,
+          lr: float = 1e-2, seed: int = 0, mse_weight: float = 0.0,
+          solver_options: dict[str, Any] | None = None,
+          on_epoch: Callable[[int, History], None] | None = None) -> History:
+    """Fit ``model`` on ``data.train`` and keep the epoch with the best validation regret.
+
+    Args:
+        model: maps contexts ``(B, d)`` to non-negative costs ``(B, n)``.
+        data: train/validation splits (see :func:`comparisons.data.make_dataset`).
+        problem: the decision problem costs are fed to.
+        loss: ``"mse"`` (two-stage) or ``"dol"`` (decision-oriented).
+        solver: for DOL, a registered differentiable solver name or a built solver.
+        epochs, batch_size, lr: Adam schedule; ``seed`` fixes the batch order.
+        mse_weight: weight of an MSE term added to the DOL loss.
+        solver_options: options for ``make(solver, problem, ...)`` when ``solver`` is a name.
+        on_epoch: called after every epoch with ``(epoch, history)`` (progress bars).
+    """
+    if loss not in LOSSES:
+        raise ValueError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
+    epochs = check_positive_int(epochs, "epochs")
+    batch_size = check_positive_int(batch_size, "batch_size")
+    lr = check_real(lr, "lr", minimum=0.0, strict=True)
+    mse_weight = check_real(mse_weight, "mse_weight", minimum=0.0)
+    layer: Solver | None = None
+    if loss == "dol":
+        if solver is None:
+            raise ValueError("solver: DOL training needs a differentiable solver, e.g. 'dcsg'")
+        layer = make(solver, problem, **(solver_options or {})) if isinstance(solver, str) \
+            else solver
+        if not isinstance(layer, Solver):
+            raise TypeError(f"solver: expected a solver name or Solver, "
+                            f"got {type(solver).__name__}")
+        if not layer.differentiable:
+            raise ValueError(f"solver: {layer.name!r} is not differentiable; DOL needs one of "
+                             "the differentiable solvers (dcsg, lp, concave, perturbed, ...)")
+    elif solver is not None and solver_options:
+        raise ValueError("solver_options: given but loss='mse' uses no solver")
+
+    z, w = data.train.z, data.train.w
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    gen = torch.Generator().manual_seed(int(seed))
+    history = History()
+    best_state = copy.deepcopy(model.state_dict())
+    forward_s = backward_s = 0.0
+    start = time.perf_counter()
+
+    def validate(epoch: int) -> None:
+        pred = predict(model, data.val.z)
+        _check_finite(pred, "the validation prediction", epoch)
+        val = regret(problem, data.val.w, pred).regret_mean
+        history.val_regret.append(val)
+        if val < history.best_val_regret:
+            history.best_val_regret, history.best_epoch = val, epoch
+            best_state.update(copy.deepcopy(model.state_dict()))
+
+    validate(0)
+    for epoch in range(1, epochs + 1):
+        model.train()
+        if layer is not None:
+            layer.train()
+        order = torch.randperm(len(data.train), generator=gen)
+        total = 0.0
+        for idx in order.split(batch_size):
+            zb, wb = z[idx], w[idx]
+            w_hat = model(zb)
+            if layer is None:
+                objective = ((w_hat - wb) ** 2).mean()
+            else:
+                t0 = time.perf_counter()
+                x_hat = layer(w_hat)
+                forward_s += time.perf_counter() - t0
+                objective = -problem.relaxed(x_hat, wb).mean()
+                if mse_weight:
+                    objective = objective + mse_weight * ((w_hat - wb) ** 2).mean()
+            _check_finite(objective.detach(), "the training loss", epoch)
+            optimizer.zero_grad()
+            t0 = time.perf_counter()
+            objective.backward()
+            backward_s += time.perf_counter() - t0
+            optimizer.step()
+            total += float(objective.detach()) * len(idx)
+            history.steps += 1
+        history.train_loss.append(total / len(data.train))
+        validate(epoch)
+        if on_epoch is not None:
+            on_epoch(epoch, history)
+    model.load_state_dict(best_state)
+    model.eval()
+    history.train_seconds = time.perf_counter() - start
+    if history.steps:
+        history.forward_ms = 1e3 * forward_s / history.steps
+        history.backward_ms = 1e3 * backward_s / history.steps
+    return history

@@ -1,0 +1,94 @@
+"""Two-stage and DOL training on a small problem."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from comparisons.data import make_cost_map, make_dataset
+from comparisons.models import MODELS, make_model
+from comparisons.scenarios import make_scenario
+from comparisons.training import TrainingDivergedError, predict, train
+from solvers import Problem
+
+
+@pytest.fixture(scope="module")
+def setup() -> tuple[Problem, object]:
+    problem = Problem(make_scenario("coverage", n=8, grid=7, seed=2).f, k=3, lam=1.0)
+    cm = make_cost_map(problem, d=3, degree=3, noise=0.2, seed=2, calibration_samples=300)
+    return problem, make_dataset(cm, 120, n_val=150, n_test=150, seed=3)
+
+
+def test_dol_training_lowers_validation_regret(setup: tuple) -> None:
+    problem, data = setup
+    model = make_model("nn1", 3, 8, seed=0)
+    hist = train(model, data, problem, "dol", "dcsg", epochs=12, lr=0.02, seed=0,
+                 solver_options={"tau": 0.5})
+    assert len(hist.val_regret) == 13 and len(hist.train_loss) == 12
+    assert hist.best_val_regret < 0.9 * hist.val_regret[0]
+    assert hist.forward_ms > 0 and hist.backward_ms > 0 and hist.steps == 12 * 4
+    # The model handed back is the best epoch's.
+    from comparisons.metrics import regret
+    assert regret(problem, data.val.w, predict(model, data.val.z)).regret_mean == \
+        pytest.approx(hist.best_val_regret)
+
+
+def test_mse_training_lowers_mse(setup: tuple) -> None:
+    problem, data = setup
+    model = make_model("linear", 3, 8, seed=0)
+    before = float(((predict(model, data.train.z) - data.train.w) ** 2).mean())
+    train(model, data, problem, "mse", epochs=20, lr=0.05, seed=0)
+    after = float(((predict(model, data.train.z) - data.train.w) ** 2).mean())
+    assert after < 0.5 * before
+
+
+def test_training_is_reproducible(setup: tuple) -> None:
+    problem, data = setup
+    runs = []
+    for _ in range(2):
+        model = make_model("nn2", 3, 8, seed=4)
+        hist = train(model, data, problem, "dol", "dcsg", epochs=2, seed=4,
+                     solver_options={"seed": 1})
+        runs.append((hist.val_regret, predict(model, data.test.z)))
+    assert runs[0][0] == runs[1][0] and torch.equal(runs[0][1], runs[1][1])
+
+
+def test_models_are_non_negative_and_sized() -> None:
+    for name in MODELS:
+        out = make_model(name, 6, 15, seed=0)(torch.randn(7, 6) * 10)
+        assert out.shape == (7, 15) and (out >= 0).all()
+    assert not torch.equal(make_model("nn1", 6, 15, seed=0)[0].weight,
+                           make_model("nn1", 6, 15, seed=1)[0].weight)
+    with pytest.raises(ValueError, match="model"):
+        make_model("transformer", 6, 15)
+
+
+class _Diverging(torch.nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.p = torch.nn.Parameter(torch.zeros(()))
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        out = torch.ones(z.shape[0], 8) + self.p
+        return out * torch.where(self.p != 0, torch.tensor(float("nan")), torch.tensor(1.0))
+
+
+def test_divergence_stops_with_a_clear_error(setup: tuple) -> None:
+    problem, data = setup
+    with pytest.raises(TrainingDivergedError, match="NaN"):
+        train(_Diverging(), data, problem, "mse", epochs=3, lr=0.1)
+
+
+def test_bad_training_arguments(setup: tuple) -> None:
+    problem, data = setup
+    model = make_model("linear", 3, 8)
+    with pytest.raises(ValueError, match="loss"):
+        train(model, data, problem, "hinge")
+    with pytest.raises(ValueError, match="solver"):
+        train(model, data, problem, "dol")
+    with pytest.raises(ValueError, match="not differentiable"):
+        train(model, data, problem, "dol", "csg")
+    with pytest.raises(ValueError, match="epochs"):
+        train(model, data, problem, "mse", epochs=0)
+    with pytest.raises(ValueError, match="lr"):
+        train(model, data, problem, "mse", lr=0.0)
