@@ -69,8 +69,9 @@ def predict(model: nn.Module, z: torch.Tensor) -> torch.Tensor:
 
 def _check_finite(t: torch.Tensor, what: str, epoch: int) -> None:
     if not bool(torch.isfinite(t).all()):
-        raise TrainingDivergedError(f"training diverged: {what} is NaN or infinite at epoch {epoch}; "
-                               "lower the learning rate or raise tau")
+        raise TrainingDivergedError(
+            f"training diverged: {what} is NaN or infinite at epoch {epoch}; "
+            "lower the learning rate or raise tau")
 
 
 def train(model: nn.Module, data: Dataset, problem: Problem, loss: str = "mse",

@@ -168,7 +168,8 @@ class ProbabilisticCoverage(_TargetProducts):
         import cvxpy as cp
 
         e, t, p = self._entries
-        log_miss = np.maximum(np.log1p(-np.minimum(p, 1.0)), _LOG_MISS_FLOOR)
+        with np.errstate(divide="ignore"):  # log1p(-1) = -inf, floored just below
+            log_miss = np.maximum(np.log1p(-np.minimum(p, 1.0)), _LOG_MISS_FLOOR)
         L = sp.csr_array((log_miss, (e, t)), shape=(self.n, self.m))
         covered = np.flatnonzero(np.bincount(t, minlength=self.m) > 0)
         a = self._weights.numpy()[covered]

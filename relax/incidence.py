@@ -20,9 +20,12 @@ def read_entries(matrix: object, name: str, num_targets: int | None = None
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
     """Return ``(elements, targets, values, n, m)`` for an ``(n, m)`` matrix-like input."""
     if sp.issparse(matrix):
-        coo = sp.coo_array(matrix)
+        coo = sp.coo_array(matrix, copy=True)
         if coo.ndim != 2:
             raise ValueError(f"{name}: expected a 2-D (n, m) matrix, got shape {coo.shape}")
+        # COO (and unsorted CSR) may repeat an (i, u) entry, meaning the sum; the closed
+        # forms need one entry per pair (a repeated factor would square (1 - p x)).
+        coo.sum_duplicates()
         n, m = coo.shape
         vals = np.asarray(coo.data, dtype=np.float64)
         rows, cols = np.asarray(coo.row, np.int64), np.asarray(coo.col, np.int64)

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 
 from relax.base import SetFunction
@@ -85,16 +86,20 @@ def _hessian_mean(f: SetFunction, q: torch.Tensor, fq: torch.Tensor) -> torch.Te
 
 
 class _SampledDerivative(torch.autograd.Function):
-    """``D(x)``, the sampled gradient of ``F``, with the sampled Hessian as its backward."""
+    """``D(x)``, the sampled gradient of ``F``, with the sampled Hessian as its backward.
+
+    ``derivative`` is ``D`` already computed on the samples ``q`` (callers that also want
+    its standard error need the per-sample values anyway); the forward passes it on.
+    """
 
     @staticmethod
-    def forward(x: torch.Tensor, q: torch.Tensor, fq: torch.Tensor,
+    def forward(x: torch.Tensor, q: torch.Tensor, fq: torch.Tensor, derivative: torch.Tensor,
                 f: SetFunction) -> torch.Tensor:
-        return _derivative_samples(f, q, fq).mean(-2)
+        return derivative.clone()
 
     @staticmethod
     def setup_context(ctx: Any, inputs: tuple[Any, ...], output: torch.Tensor) -> None:
-        _, q, fq, f = inputs
+        _, q, fq, _, f = inputs
         ctx.save_for_backward(q, fq)
         ctx.f = f
 
@@ -103,7 +108,16 @@ class _SampledDerivative(torch.autograd.Function):
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         q, fq = ctx.saved_tensors
         hess = _hessian_mean(ctx.f, q, fq)
-        return (hess @ grad.unsqueeze(-1)).squeeze(-1), None, None, None
+        return (hess @ grad.unsqueeze(-1)).squeeze(-1), None, None, None, None
+
+
+def _derivative(x: torch.Tensor, q: torch.Tensor, fq: torch.Tensor, f: SetFunction,
+                per_sample: torch.Tensor | None = None) -> torch.Tensor:
+    """Differentiable ``D(x)`` on the samples ``q`` (per-sample values computed if absent)."""
+    if per_sample is None:
+        with torch.no_grad():
+            per_sample = _derivative_samples(f, q, fq)
+    return _SampledDerivative.apply(x, q, fq, per_sample.mean(-2), f)
 
 
 class _SampledExtension(torch.autograd.Function):
@@ -124,7 +138,7 @@ class _SampledExtension(torch.autograd.Function):
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         x, q, fq = ctx.saved_tensors
         # Through another Function, so a double backward gets the sampled Hessian.
-        derivative = _SampledDerivative.apply(x, q, fq, ctx.f)
+        derivative = _derivative(x, q, fq, ctx.f)
         return grad.unsqueeze(-1) * derivative, None, None, None
 
 
@@ -154,8 +168,8 @@ class MonteCarlo(SetFunction):
         if isinstance(generator, bool):
             raise TypeError("generator: expected a torch.Generator, an int seed or None, "
                             "got bool")
-        if isinstance(generator, int):
-            seed = generator
+        if isinstance(generator, int | np.integer):
+            seed = int(generator)
             generator = torch.Generator()
             generator.manual_seed(seed)
         elif generator is not None and not isinstance(generator, torch.Generator):
@@ -203,7 +217,7 @@ class MonteCarlo(SetFunction):
         q, fq = self._sample(x)
         with torch.no_grad():
             per_sample = _derivative_samples(self._f, q, fq)
-        derivative = _SampledDerivative.apply(x, q, fq, self._f)
+        derivative = _derivative(x, q, fq, self._f, per_sample)
         error = (1 - x.detach()) * self._std_error(per_sample, -2)
         return (1 - x) * derivative, error
 
@@ -220,10 +234,10 @@ class MonteCarlo(SetFunction):
 
     def _gains(self, x: torch.Tensor) -> torch.Tensor:
         q, fq = self._sample(x)
-        return (1 - x) * _SampledDerivative.apply(x, q, fq, self._f)
+        return (1 - x) * _derivative(x, q, fq, self._f)
 
     def _sample(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``M`` Bernoulli(x) masks per batch row, ``(..., M, n)``, and their values ``(..., M)``."""
+        """``M`` Bernoulli(x) masks per row, ``(..., M, n)``, and their values ``(..., M)``."""
         with torch.no_grad():
             xd = x.detach()
             shape = xd.shape[:-1] + (self._samples, self._n)

@@ -89,7 +89,9 @@ class Segments:
         """Sum per-entry contributions ``(..., m_b, L)`` into their elements: ``(..., n)``."""
         out = torch.zeros(like.shape[:-1] + (self.n + 1,), dtype=like.dtype, device=like.device)
         for part, table in zip(parts, element_tables, strict=True):
-            out = out.index_add(-1, table.reshape(-1), part.reshape(part.shape[:-2] + (-1,)))
+            # An explicit size, not -1: an empty batch has no -1 to infer.
+            flat = part.reshape(part.shape[:-2] + (part.shape[-2] * part.shape[-1],))
+            out = out.index_add(-1, table.reshape(-1), flat)
         return out[..., : self.n]
 
 
