@@ -25,6 +25,10 @@ same samples with both coordinates flipped: ``n (n - 1) / 2`` more value calls p
 sample and an ``(..., M, n (n - 1) / 2, n)`` mask tensor, so backpropagating through
 ``gains`` is meant for small ``n`` (tens of elements).
 
+Cost per batch row, in calls of ``f.value`` on one mask: ``multilinear`` forward ``M``;
+its backward, and ``gains`` forward, ``M (n + 1)`` (an ``(..., M, n, n)`` mask tensor);
+``gains`` backward ``M n (n - 1) / 2`` more. Each is one batched ``f.value`` call.
+
 At a 0/1 point every sample equals ``x``, so the value, the gradient estimate and the
 gains are exact (zero standard error).
 
@@ -156,6 +160,11 @@ class MonteCarlo(SetFunction):
         samples: number of Bernoulli samples ``M`` per evaluation (int >= 1).
         generator: a ``torch.Generator`` (used as is), an int seed (a private CPU
             generator seeded once) or ``None`` (torch's global generator).
+
+    Sampling, fixed so runs are reproducible: each call draws float64 uniforms ``u`` of
+    shape ``(..., samples, n)`` (float32 on mps) from the generator, on the generator's
+    device (then moved to ``x``'s), and sets ``q = [u < x]``; float32 and float64 inputs
+    thus see the same masks.
 
     Reference: the seed (derivative formula); Calinescu et al., SIAM J. Comput. 2011.
     """
