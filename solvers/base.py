@@ -84,8 +84,11 @@ class Solver(nn.Module):
     def random(self, shape: tuple[int, ...], like: torch.Tensor, kind: str = "uniform"
                ) -> torch.Tensor:
         """Uniform or standard-normal samples from the solver's generator, on ``like``."""
+        samplers = {"uniform": torch.rand, "normal": torch.randn}
+        if kind not in samplers:
+            raise ValueError(f"kind: expected 'uniform' or 'normal', got {kind!r}")
         gen = self.generator(like.device)
-        sampler = torch.rand if kind == "uniform" else torch.randn
+        sampler = samplers[kind]
         out = sampler(shape, generator=gen, device=gen.device, dtype=like.dtype)
         return out.to(like.device)
 

@@ -13,6 +13,7 @@ import types
 import typing
 from typing import Any, Literal, Union, get_args, get_origin
 
+import numpy as np
 import torch
 
 __all__ = ["NoOptions", "describe_options", "make_generator", "parse_options"]
@@ -50,9 +51,10 @@ def _matches(value: Any, tp: Any) -> bool:
     if tp is bool:
         return isinstance(value, bool)
     if tp is int:
-        return isinstance(value, int) and not isinstance(value, bool)
+        return isinstance(value, int | np.integer) and not isinstance(value, bool)
     if tp is float:
-        return isinstance(value, int | float) and not isinstance(value, bool)
+        return isinstance(value, int | float | np.integer | np.floating) and \
+            not isinstance(value, bool)
     if isinstance(tp, type):
         return isinstance(value, tp)
     return True
@@ -60,8 +62,13 @@ def _matches(value: Any, tp: Any) -> bool:
 
 def _coerce(value: Any, tp: Any) -> Any:
     # An int given for a float field becomes a float, so repr and arithmetic agree.
-    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+    if tp is float and isinstance(value, int | np.integer | np.floating) and \
+            not isinstance(value, bool):
         return float(value)
+    if tp is int and isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating | np.integer):  # inside a union: plain Python numbers
+        return value.item()
     return value
 
 

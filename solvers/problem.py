@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 
 from relax.base import SetFunction
@@ -36,7 +37,7 @@ class Problem:
     def __init__(self, f: SetFunction, k: int, lam: float = 1.0) -> None:
         if not isinstance(f, SetFunction):
             raise TypeError(f"f: expected a relax.SetFunction, got {type(f).__name__}")
-        if isinstance(k, bool) or not isinstance(k, int):
+        if isinstance(k, bool) or not isinstance(k, int | np.integer):
             raise TypeError(f"k: expected an int >= 0, got {type(k).__name__}")
         if k < 0:
             raise ValueError(f"k: must be an int >= 0, got {k}")

@@ -1,0 +1,234 @@
+"""Sweep configuration: TOML files and flags with the same keys, expanded to a grid.
+
+A configuration is a flat table whose keys equal the ``diffsub compare`` flag names
+(with ``-`` read as ``_``). Every cell parameter accepts one value or a list; lists
+expand to the Cartesian grid. ``solver`` names ``"mse"`` (two-stage) or a registered
+differentiable solver (DOL through it); ``[solver_options.NAME]`` tables pass typed
+options to that solver. Unknown keys, wrong types and unknown solvers are
+:class:`ConfigError` naming the key, raised before anything runs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from comparisons.models import MODELS
+from comparisons.scenarios import KINDS
+from solvers import available, get, options_of
+from solvers.options import parse_options
+
+__all__ = ["CELL_KEYS", "RUN_KEYS", "Cell", "ConfigError", "SweepConfig", "load_config",
+           "preset_names"]
+
+
+class ConfigError(ValueError):
+    """A configuration key, value or type is invalid (a CLI usage error)."""
+
+
+# key -> (type, default). Each may be given as one value or a list (a grid axis).
+CELL_KEYS: dict[str, tuple[type, Any]] = {
+    "experiment": (str, "E3"),
+    "kind": (str, "coverage"),
+    "n": (int, 15),
+    "k": (int, 5),
+    "lam": (float, 1.0),
+    "d": (int, 6),
+    "degree": (int, 4),
+    "noise": (float, 0.5),
+    "n_train": (int, 100),
+    "n_val": (int, 200),
+    "n_test": (int, 1000),
+    "model": (str, "nn1"),
+    "solver": (str, "dcsg"),
+    "epochs": (int, 30),
+    "batch_size": (int, 32),
+    "lr": (float, 0.01),
+    "mse_weight": (float, 0.0),
+    "seed": (int, 0),
+    "instance_seed": (int, 0),
+    "threads": (int, 1),
+}
+# Keys that shape how a run executes, not what it computes (excluded from the identity).
+RUN_KEYS: dict[str, tuple[type, Any]] = {
+    "name": (str, "sweep"),
+    "executor": (str, "local"),
+    "workers": (int, 2),
+    "ray_address": (str, ""),
+}
+EXECUTORS = ("local", "process", "ray")
+# Grid axes in the order cells are enumerated (slowest first).
+_AXIS_ORDER = ["experiment", "kind", "model", "n_train", "solver", "seed"]
+
+
+def _check_type(key: str, value: Any, tp: type) -> Any:
+    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if (isinstance(value, bool) and tp is not bool) or not isinstance(value, tp):
+        raise ConfigError(f"{key}: expected {tp.__name__}, got {value!r} "
+                          f"({type(value).__name__})")
+    return value
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One grid point: every parameter of one training run."""
+
+    params: dict[str, Any]
+    solver_options: dict[str, Any]
+
+    @property
+    def key(self) -> str:
+        """Stable identity: a hash of the parameters and the solver's options."""
+        blob = json.dumps({"params": self.params, "solver_options": self.solver_options},
+                          sort_keys=True)
+        return hashlib.sha1(blob.encode()).hexdigest()[:16]
+
+    def label(self) -> str:
+        """Short human-readable name for progress bars and error lists."""
+        p = self.params
+        return f"{p['model']}/{p['solver']}/n_train={p['n_train']}/seed={p['seed']}"
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """A validated sweep: grid values per key, solver options, run settings."""
+
+    grid: dict[str, list[Any]]
+    solver_options: dict[str, dict[str, Any]]
+    run: dict[str, Any]
+
+    def cells(self) -> list[Cell]:
+        """The Cartesian grid, in a deterministic order."""
+        keys = [k for k in _AXIS_ORDER if k in self.grid] + sorted(
+            k for k in self.grid if k not in _AXIS_ORDER)
+        out = []
+        for combo in itertools.product(*(self.grid[k] for k in keys)):
+            params = dict(zip(keys, combo, strict=True))
+            opts = self.solver_options.get(params["solver"], {})
+            out.append(Cell(params=params, solver_options=dict(sorted(opts.items()))))
+        return out
+
+    def identity(self) -> dict[str, Any]:
+        """What determines the results (the run settings excluded): the resume check."""
+        return {"grid": self.grid, "solver_options": self.solver_options}
+
+
+def preset_names() -> list[str]:
+    """The shipped presets (``comparisons/presets/*.toml``)."""
+    folder = resources.files("comparisons") / "presets"
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def _read_toml(source: str | Path) -> dict[str, Any]:
+    name = str(source)
+    if name in preset_names():
+        text = (resources.files("comparisons") / "presets" / f"{name}.toml").read_text()
+    else:
+        path = Path(source)
+        if not path.is_file():
+            raise ConfigError(f"config: {name!r} is neither a preset "
+                              f"({', '.join(preset_names())}) nor a TOML file")
+        text = path.read_text()
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"config: {name} is not valid TOML: {err}") from None
+
+
+def _validate_solver_options(table: Any) -> dict[str, dict[str, Any]]:
+    if not isinstance(table, dict):
+        raise ConfigError("solver_options: expected a table of [solver_options.NAME] tables")
+    out = {}
+    for name, opts in table.items():
+        if name not in available():
+            raise ConfigError(f"solver_options.{name}: unknown solver; available: "
+                              f"{', '.join(available())}")
+        if not isinstance(opts, dict):
+            raise ConfigError(f"solver_options.{name}: expected a table of options")
+        try:
+            parse_options(get(name).Options, dict(opts), name)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"solver_options.{name}: {err}") from None
+        out[name] = dict(opts)
+    return out
+
+
+def load_config(source: str | Path | None = None, overrides: dict[str, Any] | None = None
+                ) -> SweepConfig:
+    """Read a preset or TOML file (or nothing), apply flag ``overrides``, validate."""
+    raw: dict[str, Any] = _read_toml(source) if source is not None else {}
+    for key, value in (overrides or {}).items():
+        if value is not None:
+            raw[key] = value
+    solver_options = _validate_solver_options(raw.pop("solver_options", {}))
+    unknown = sorted(set(raw) - set(CELL_KEYS) - set(RUN_KEYS))
+    if unknown:
+        raise ConfigError(f"config: unknown key(s) {', '.join(unknown)}; valid keys: "
+                          f"{', '.join([*CELL_KEYS, *RUN_KEYS, 'solver_options'])}")
+    run = {}
+    for key, (tp, default) in RUN_KEYS.items():
+        run[key] = _check_type(key, raw.get(key, default), tp)
+    if run["executor"] not in EXECUTORS:
+        raise ConfigError(f"executor: expected one of {', '.join(EXECUTORS)}, "
+                          f"got {run['executor']!r}")
+    if run["workers"] < 1:
+        raise ConfigError(f"workers: must be >= 1, got {run['workers']}")
+    grid: dict[str, list[Any]] = {}
+    for key, (tp, default) in CELL_KEYS.items():
+        value = raw.get(key, default)
+        values = value if isinstance(value, list) else [value]
+        if not values:
+            raise ConfigError(f"{key}: an empty list leaves nothing to run")
+        grid[key] = [_check_type(key, v, tp) for v in values]
+    _check_values(grid)
+    return SweepConfig(grid=grid, solver_options=solver_options, run=run)
+
+
+def _check_values(grid: dict[str, list[Any]]) -> None:
+    differentiable = sorted(name for name in available() if get(name).differentiable)
+    for s in grid["solver"]:
+        if s != "mse" and s not in differentiable:
+            raise ConfigError(f"solver: {s!r} is not 'mse' or a differentiable solver; "
+                              f"choose from mse, {', '.join(differentiable)}")
+    for m in grid["model"]:
+        if m not in MODELS:
+            raise ConfigError(f"model: expected one of {', '.join(MODELS)}, got {m!r}")
+    for kind in grid["kind"]:
+        if kind not in KINDS:
+            raise ConfigError(f"kind: expected one of {', '.join(KINDS)}, got {kind!r}")
+    for e in grid["experiment"]:
+        if e != "E3":
+            raise ConfigError(f"experiment: compare runs the E3 grid; got {e!r} "
+                              "(use `diffsub experiment e1|e2`)")
+    positive = ["n", "d", "degree", "n_train", "n_val", "n_test", "epochs", "batch_size",
+                "threads"]
+    for key in positive:
+        for v in grid[key]:
+            if v < 1:
+                raise ConfigError(f"{key}: must be >= 1, got {v}")
+    for key in ("k", "seed", "instance_seed"):
+        for v in grid[key]:
+            if v < 0:
+                raise ConfigError(f"{key}: must be >= 0, got {v}")
+    for key in ("lam", "mse_weight"):
+        for v in grid[key]:
+            if v < 0:
+                raise ConfigError(f"{key}: must be >= 0, got {v}")
+    for v in grid["lr"]:
+        if v <= 0:
+            raise ConfigError(f"lr: must be > 0, got {v}")
+    for v in grid["noise"]:
+        if not 0 <= v < 1:
+            raise ConfigError(f"noise: must be in [0, 1), got {v}")
+
+
+def options_table(name: str) -> list[tuple[str, str, Any]]:
+    """Re-exported for the CLI listing."""
+    return options_of(name)

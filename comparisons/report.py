@@ -1,0 +1,311 @@
+"""Reports built from a stored run, never during it: Markdown pages and PNG figures.
+
+``write_report(run_dir, out_dir)`` reads ``results.sqlite`` and ``manifest.json`` and
+writes, for whatever the run holds:
+
+* ``e3_regret.md``: normalized test regret vs training-set size per model, mean +- std
+  over seeds for every solver, with a figure per model (``figures/e3_regret.png``);
+* ``runtime.md``: training time and solver forward/backward time per solver;
+* ``e1_algorithms.md``: the D-CSG/CSG and NG/CSG ratio distributions and runtime ratio;
+* ``e2_qualitative.md``: the decision boundaries and the seed's Fig. 4-like figure;
+* ``results.csv``: every cell row;
+
+each page ending with the run's machine, versions, git commit and wall time.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from comparisons.store import ResultStore
+
+__all__ = ["summary_table", "write_report"]
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    arr = np.asarray([v for v in values if v is not None and not math.isnan(v)], dtype=float)
+    if arr.size == 0:
+        return math.nan, math.nan
+    return float(arr.mean()), float(arr.std())
+
+
+def _fmt(mean: float, std: float, digits: int = 4) -> str:
+    if math.isnan(mean):
+        return "n/a"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _solver_order(solvers: set[str]) -> list[str]:
+    return sorted(solvers, key=lambda s: (s != "mse", s))
+
+
+def summary_table(rows: list[dict[str, Any]]) -> str:
+    """Regret mean ± std over seeds per (model, n_train) x solver, and time per solver."""
+    ok = [r for r in rows if r["status"] == "ok"]
+    if not ok:
+        return "no finished cells"
+    solvers = _solver_order({r["solver"] for r in ok})
+    groups: dict[tuple[str, int], dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for r in ok:
+        groups[(r["model"], r["n_train"])][r["solver"]].append(r["regret_mean"])
+    body = []
+    for (model, n_train) in sorted(groups):
+        body.append([model, str(n_train)] + [_fmt(*_mean_std(groups[(model, n_train)][s]))
+                                             for s in solvers])
+    regret = _table(["model", "n_train", *solvers], body)
+    timing = _runtime_rows(ok)
+    return regret + "\n\n" + _table(
+        ["solver", "train s (mean)", "forward ms/batch", "backward ms/batch", "cells"], timing)
+
+
+def _runtime_rows(ok: list[dict[str, Any]]) -> list[list[str]]:
+    by: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for r in ok:
+        by[r["solver"]].append(r)
+    out = []
+    for s in _solver_order(set(by)):
+        rs = by[s]
+        out.append([s, f"{np.mean([r['train_seconds'] for r in rs]):.2f}",
+                    f"{np.mean([r['forward_ms'] for r in rs]):.2f}",
+                    f"{np.mean([r['backward_ms'] for r in rs]):.2f}", str(len(rs))])
+    return out
+
+
+def _footer(run_dir: Path, rows: list[dict[str, Any]]) -> str:
+    path = run_dir / "manifest.json"
+    info = json.loads(path.read_text()) if path.exists() else {}
+    times = [(r.get("started_at"), r.get("finished_at")) for r in rows if r.get("started_at")]
+    wall = "n/a"
+    if times:
+        start = min(dt.datetime.fromisoformat(a) for a, _ in times)
+        end = max(dt.datetime.fromisoformat(b) for _, b in times if b)
+        wall = f"{(end - start).total_seconds():.0f} s (first cell start to last cell end)"
+    machine = info.get("machine", {})
+    versions = ", ".join(f"{k} {v}" for k, v in info.get("versions", {}).items() if v)
+    return "\n".join([
+        "", "## Provenance", "",
+        f"- machine: {machine.get('platform', 'n/a')}, {machine.get('cpus', '?')} CPUs, "
+        f"Python {machine.get('python', '?')}",
+        f"- versions: {versions or 'n/a'}",
+        f"- git commit: {info.get('git_commit') or 'n/a'}",
+        f"- run: {info.get('run', {})}",
+        f"- wall time: {wall}", ""])
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _e3(ok: list[dict[str, Any]], out: Path, footer: str) -> Path:
+    plt = _plt()
+    models = sorted({r["model"] for r in ok})
+    solvers = _solver_order({r["solver"] for r in ok})
+    fig, axes = plt.subplots(1, len(models), figsize=(5.5 * len(models), 4), squeeze=False)
+    sections = []
+    for ax, model in zip(axes[0], models, strict=True):
+        rows_m = [r for r in ok if r["model"] == model]
+        sizes = sorted({r["n_train"] for r in rows_m})
+        body = []
+        for n_train in sizes:
+            cells = [_mean_std([r["regret_mean"] for r in rows_m
+                                if r["n_train"] == n_train and r["solver"] == s])
+                     for s in solvers]
+            body.append([str(n_train)] + [_fmt(m, sd) for m, sd in cells])
+        for s in solvers:
+            stats = [_mean_std([r["regret_mean"] for r in rows_m
+                                if r["n_train"] == n and r["solver"] == s]) for n in sizes]
+            mean = np.array([m for m, _ in stats])
+            std = np.array([sd for _, sd in stats])
+            label = "two-stage (MSE)" if s == "mse" else f"DOL: {s}"
+            ax.plot(sizes, mean, marker="o", label=label)
+            ax.fill_between(sizes, mean - std, mean + std, alpha=0.15)
+        ax.set_xscale("log")
+        ax.set_xlabel("training samples")
+        ax.set_ylabel("normalized test regret")
+        ax.set_title(model)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        excluded = sorted({r["n_excluded"] for r in rows_m})
+        seeds = sorted({r["seed"] for r in rows_m})
+        sections.append(f"### {model}\n\n" + _table(["n_train", *solvers], body) +
+                        f"\n\nMean ± std over {len(seeds)} seed(s) of each cell's mean test "
+                        f"regret. Test samples whose CSG value on true costs is <= 0 are "
+                        f"excluded from the normalized regret (per cell: "
+                        f"{', '.join(map(str, excluded))} of {rows_m[0]['n_samples']}).\n")
+    fig.tight_layout()
+    (out / "figures").mkdir(exist_ok=True)
+    fig.savefig(out / "figures" / "e3_regret.png", dpi=120)
+    plt.close(fig)
+    page = out / "e3_regret.md"
+    page.write_text("# E3: decision regret vs training-set size\n\n"
+                    "Normalized regret |g(S_csg(w), w) - g(S_csg(w_hat), w)| / g(S_csg(w), w) "
+                    "of CSG decisions on predicted costs, scored with true costs.\n\n"
+                    "![regret vs samples](figures/e3_regret.png)\n\n" + "\n".join(sections)
+                    + footer)
+    return page
+
+
+def _runtime(ok: list[dict[str, Any]], out: Path, footer: str) -> Path:
+    plt = _plt()
+    rows = _runtime_rows(ok)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    names = [r[0] for r in rows]
+    ax.bar(names, [float(r[2]) for r in rows], label="forward")
+    ax.bar(names, [float(r[3]) for r in rows], bottom=[float(r[2]) for r in rows],
+           label="backward")
+    ax.set_ylabel("ms per training batch")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    (out / "figures").mkdir(exist_ok=True)
+    fig.savefig(out / "figures" / "runtime.png", dpi=120)
+    plt.close(fig)
+    page = out / "runtime.md"
+    page.write_text("# Runtime per solver\n\nMeans over the run's cells. Forward is the "
+                    "solver's forward pass per training batch; backward is the whole "
+                    "backward pass of the loss (model and solver). MSE has no solver.\n\n"
+                    "![runtime](figures/runtime.png)\n\n" +
+                    _table(["solver", "train s (mean)", "forward ms/batch",
+                            "backward ms/batch", "cells"], rows) + "\n" + footer)
+    return page
+
+
+def _e1(records: list[dict[str, Any]], out: Path, footer: str) -> Path:
+    plt = _plt()
+    d = np.array([r["ratio_dcsg"] for r in records], dtype=float)
+    g = np.array([r["ratio_ng"] for r in records], dtype=float)
+    keep = ~np.isnan(d)
+    d, g = d[keep], g[keep]
+    csg = np.array([r["csg_ms"] for r in records])
+    fwd = np.array([r["dcsg_forward_ms"] for r in records])
+    fb = np.array([r["dcsg_forward_backward_ms"] for r in records])
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    bins = np.linspace(min(d.min(), g.min()), max(d.max(), g.max()), 30)
+    ax.hist(d, bins=bins, alpha=0.6, label="D-CSG / CSG")
+    ax.hist(g, bins=bins, alpha=0.6, label="NG / CSG")
+    ax.axvline(1.0, color="k", lw=0.8)
+    ax.set_xlabel("objective ratio to CSG")
+    ax.set_ylabel("instances")
+    ax.legend()
+    fig.tight_layout()
+    (out / "figures").mkdir(exist_ok=True)
+    fig.savefig(out / "figures" / "e1_ratios.png", dpi=120)
+    plt.close(fig)
+
+    def stats(a: np.ndarray) -> list[str]:
+        return [f"{a.mean():.4f}", f"{np.median(a):.4f}", f"{a.std():.4f}", f"{a.min():.4f}",
+                f"{a.max():.4f}"]
+
+    r0 = records[0]
+    page = out / "e1_algorithms.md"
+    page.write_text(
+        "# E1: D-CSG against CSG and naive greedy\n\n"
+        f"{len(records)} random coverage instances (n = {r0['n']}, k = {r0['k']}, "
+        f"lam = {r0['lam']}), D-CSG at tau = {r0['tau']} in eval mode (no noise); "
+        f"{int((~keep).sum())} instances with CSG value <= 0 excluded.\n\n"
+        "![ratios](figures/e1_ratios.png)\n\n" +
+        _table(["ratio", "mean", "median", "std", "min", "max"],
+               [["relaxed(D-CSG) / value(CSG)", *stats(d)], ["value(NG) / value(CSG)",
+                                                              *stats(g)]]) +
+        "\n\nSingle-instance runtime (median per instance, then median over instances):\n\n" +
+        _table(["CSG ms", "D-CSG forward ms", "D-CSG forward+backward ms",
+                "forward / CSG", "forward+backward / CSG"],
+               [[f"{np.median(csg):.3f}", f"{np.median(fwd):.3f}", f"{np.median(fb):.3f}",
+                 f"{np.median(fwd / csg):.2f}", f"{np.median(fb / csg):.2f}"]]) + "\n" + footer)
+    return page
+
+
+def _e2(records: list[dict[str, Any]], out: Path, footer: str) -> Path:
+    import torch
+
+    from comparisons.experiments import e2_ground_truth
+
+    plt = _plt()
+    by = {r["model"]: r for r in records}
+    z = torch.linspace(0, 8, 400, dtype=torch.float64)
+    truth = e2_ground_truth(z)
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), sharey=True)
+    titles = {"optimal": "(a) ground truth", "mse": "(b) linear fit by MSE",
+              "dol": "(c) linear fit by DOL (D-CSG)"}
+    for ax, name in zip(axes, ["optimal", "mse", "dol"], strict=True):
+        if name == "optimal":
+            ax.plot(z, truth[:, 0], label="w1(z)")
+            ax.plot(z, truth[:, 1], label="w2(z)")
+        else:
+            r = by[name]
+            ax.plot(z, r["slope_w1"] * z + r["bias_w1"], label="w1 model")
+            ax.plot(z, r["slope_w2"] * z + r["bias_w2"], label="w2 model")
+            ax.plot(z, truth[:, 0], color="C0", alpha=0.3, lw=0.8)
+            ax.plot(z, truth[:, 1], color="C1", alpha=0.3, lw=0.8)
+        r = by[name]
+        ax.axvline(r["boundary_exact"], color="r", ls="--", lw=1, label="exact rule")
+        ax.axvline(r["boundary_csg"], color="b", ls=":", lw=1, label="CSG rule")
+        ax.set_title(titles[name])
+        ax.set_xlabel("context z")
+        ax.set_xlim(0, 8)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("cost")
+    fig.tight_layout()
+    (out / "figures").mkdir(exist_ok=True)
+    fig.savefig(out / "figures" / "e2_boundaries.png", dpi=120)
+    plt.close(fig)
+    rows = [[name, f"{by[name]['boundary_exact']:.3f}", f"{by[name]['boundary_csg']:.3f}",
+             f"{by[name]['regret_exact']:.4f}", f"{by[name]['regret_csg']:.4f}"]
+            for name in ("optimal", "mse", "dol")]
+    page = out / "e2_qualitative.md"
+    page.write_text(
+        "# E2: the qualitative example\n\n"
+        "The seed's Table I function (f(s1)=16, f(s2)=17, f(s3)=25, f(s1,s2)=21, "
+        "f(s1,s3)=37, f(s2,s3)=38, f(all)=41), k = 2, lam = 1, w3 = 1. Ground truth "
+        "w1(z) = 3 + sin(z)/2, w2(z) = w1(z) + exp((z - 4.45)/2): the exact optimum "
+        "switches from {s2, s3} to {s1, s3} where w2 - w1 = 1, at z = 4.45. CSG doubles "
+        "costs in its scores: after picking s3 it compares 12 - 2 w1 with 13 - 2 w2, so "
+        "its own rule switches where w2 - w1 = 0.5. Each model's boundary is reported "
+        "under both rules; regrets are mean g(exact(w)) - g(rule(w_hat)) on a grid of z "
+        "in [0, 8].\n\n![boundaries](figures/e2_boundaries.png)\n\n" +
+        _table(["model", "boundary, exact rule", "boundary, CSG rule",
+                "regret, exact rule", "regret, CSG rule"], rows) + "\n" + footer)
+    return page
+
+
+def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
+    """Write the pages and figures for the run in ``run_dir``; returns the pages."""
+    run_dir = Path(run_dir)
+    db = run_dir / "results.sqlite"
+    if not db.exists():
+        raise FileNotFoundError(f"run_dir: no results.sqlite in {run_dir}")
+    out = Path(out_dir) if out_dir is not None else run_dir / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    pages = []
+    with ResultStore(db) as store:
+        rows = store.rows()
+        ok = [r for r in rows if r["status"] == "ok"]
+        footer = _footer(run_dir, rows)
+        if ok:
+            pages.append(_e3(ok, out, footer))
+            pages.append(_runtime(ok, out, footer))
+            store.export_csv(out / "results.csv")
+        if "E1" in store.experiments():
+            pages.append(_e1(store.records("E1"), out, _footer(run_dir, [])))
+        if "E2" in store.experiments():
+            pages.append(_e2(store.records("E2"), out, _footer(run_dir, [])))
+    return pages

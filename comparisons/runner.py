@@ -1,0 +1,232 @@
+"""The sweep runner: cells on an executor, each result stored the moment it ends.
+
+``run_sweep(config, run_dir)`` writes ``manifest.json`` (config, versions, git commit,
+machine), skips cells already stored as ``ok`` (resume), runs the rest on the chosen
+executor and stores each row as it arrives. Executors:
+
+* ``local``: one cell after another in this process;
+* ``process``: a pool of worker processes on this machine (spawned, not forked, so
+  torch's thread pools start clean);
+* ``ray``: Ray tasks, on the cluster at ``ray_address`` or on a local Ray started with
+  ``workers`` CPUs, dashboard off, bound to loopback.
+
+Workers only compute; the driver alone writes the store. Each cell fixes torch's thread
+count (``threads``) and every seed, so the same cell gives the same row on every
+executor (timing columns aside).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import platform
+import subprocess
+import traceback
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from comparisons.config import Cell, ConfigError, SweepConfig
+from comparisons.store import ResultStore
+
+__all__ = ["SweepResult", "manifest", "run_cell", "run_sweep", "write_experiment_manifest"]
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+
+
+def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
+    """Run one E3 cell (``{"key", "params", "solver_options"}``) and return its store row.
+
+    Never raises for a failing cell: the row carries ``status = "failed"`` and the error.
+    """
+    import torch
+
+    from comparisons.experiments import e3_cell
+
+    params = dict(cell["params"])
+    torch.set_num_threads(int(params.pop("threads", 1)))
+    params.pop("experiment", None)
+    solver = params.pop("solver")
+    loss = "mse" if solver == "mse" else "dol"
+    base = {"cell_key": cell["key"], "experiment": "E3", "kind": params["kind"],
+            "solver": solver, "loss": loss, "model": params["model"],
+            "n_train": params["n_train"], "seed": params["seed"],
+            "params": {"params": cell["params"], "solver_options": cell["solver_options"]},
+            "started_at": _now()}
+    try:
+        record = e3_cell(loss=loss, solver=None if loss == "mse" else solver,
+                         solver_options=cell["solver_options"], **params)
+    except Exception as err:  # a failing cell is recorded; the sweep goes on
+        tail = traceback.format_exc(limit=-3)
+        return {**base, "status": "failed", "error": f"{type(err).__name__}: {err}\n{tail}",
+                "finished_at": _now()}
+    keep = {k: record[k] for k in ("regret_mean", "regret_median", "regret_std",
+                                   "abs_regret", "mse", "n_excluded", "n_samples",
+                                   "train_seconds", "forward_ms", "backward_ms",
+                                   "best_epoch", "best_val_regret")}
+    return {**base, **keep, "status": "ok", "error": None, "finished_at": _now()}
+
+
+# ----------------------------------------------------------------- executors
+def _local(fn: Callable[[Any], Any], items: list[Any], _config: SweepConfig) -> Iterator[Any]:
+    for item in items:
+        yield fn(item)
+
+
+def _process(fn: Callable[[Any], Any], items: list[Any], config: SweepConfig
+             ) -> Iterator[Any]:
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    pool = ProcessPoolExecutor(max_workers=config.run["workers"],
+                               mp_context=mp.get_context("spawn"))
+    try:
+        futures = [pool.submit(fn, item) for item in items]
+        for fut in as_completed(futures):
+            yield fut.result()
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _ray(fn: Callable[[Any], Any], items: list[Any], config: SweepConfig) -> Iterator[Any]:
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("executor: 'ray' needs Ray; install it with "
+                          "pip install -e '.[ray]'") from None
+    started = False
+    if not ray.is_initialized():
+        address = config.run["ray_address"] or None
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=config.run["workers"], include_dashboard=False,
+                     _node_ip_address="127.0.0.1", log_to_driver=False)
+        started = True
+    try:
+        remote = ray.remote(num_cpus=1)(fn)
+        pending = [remote.remote(item) for item in items]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
+    finally:
+        if started:
+            ray.shutdown()
+
+
+EXECUTORS: dict[str, Callable[..., Iterator[Any]]] = {
+    "local": _local, "process": _process, "ray": _ray}
+
+
+# ------------------------------------------------------------------ manifest
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).resolve().parent, timeout=5, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def manifest(config: SweepConfig) -> dict[str, Any]:
+    """Config, package versions, git commit and machine of a run."""
+    versions = {}
+    for pkg in ("diffsub", "torch", "numpy", "scipy", "cvxpy", "cvxpylayers", "diffcp"):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = None
+    return {
+        "config": config.identity(), "run": config.run, "versions": versions,
+        "git_commit": _git_commit(), "created_at": _now(),
+        "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                    "python": platform.python_version(), "cpus": os.cpu_count()},
+    }
+
+
+def _check_manifest(run_dir: Path, config: SweepConfig) -> None:
+    path = run_dir / "manifest.json"
+    if path.exists():
+        try:
+            stored = json.loads(path.read_text())["config"]
+        except (json.JSONDecodeError, KeyError, TypeError):
+            raise ConfigError(f"run_dir: {path} is not a diffsub manifest; use a new "
+                              "run directory") from None
+        if stored != json.loads(json.dumps(config.identity())):
+            raise ConfigError(f"run_dir: {run_dir} holds a run of a different config; "
+                              "rerun with the same config to resume, or choose a new "
+                              "--run-dir")
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(manifest(config), indent=2, sort_keys=True))
+    os.replace(tmp, path)  # atomic: a kill never leaves half a manifest
+
+
+def write_experiment_manifest(run_dir: str | Path, experiment: str,
+                              params: dict[str, Any]) -> None:
+    """Record an experiment's parameters (and versions, commit, machine) in the manifest."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / "manifest.json"
+    info = json.loads(path.read_text()) if path.exists() else None
+    if not isinstance(info, dict):
+        from comparisons.config import load_config
+
+        info = manifest(load_config(None))
+        info["config"] = None
+    info.setdefault("experiments", {})[experiment] = params
+    info["git_commit"] = _git_commit()
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(info, indent=2, sort_keys=True))
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------- sweep
+@dataclass
+class SweepResult:
+    """What a sweep did: cells run now, skipped (already stored), failed."""
+
+    total: int
+    skipped: int
+    ran: int = 0
+    failed: list[str] = field(default_factory=list)
+
+
+def run_sweep(config: SweepConfig, run_dir: str | Path, *,
+              on_cell: Callable[[Cell, dict[str, Any]], None] | None = None,
+              progress: Callable[[Iterable[Any], int], Iterable[Any]] | None = None
+              ) -> SweepResult:
+    """Run the missing cells of ``config`` into ``run_dir`` (see module docstring).
+
+    Args:
+        on_cell: called after each stored row (cell, row), e.g. to update a progress bar.
+        progress: optional wrapper around the result stream (``tqdm``-like).
+    """
+    run_dir = Path(run_dir)
+    _check_manifest(run_dir, config)
+    cells = config.cells()
+    with ResultStore(run_dir / "results.sqlite") as store:
+        done = store.finished_keys()
+        todo = [c for c in cells if c.key not in done]
+        result = SweepResult(total=len(cells), skipped=len(cells) - len(todo))
+        by_key = {c.key: c for c in todo}
+        items = [{"key": c.key, "params": c.params, "solver_options": c.solver_options}
+                 for c in todo]
+        stream = EXECUTORS[config.run["executor"]](run_cell, items, config)
+        if progress is not None:
+            stream = progress(stream, len(items))
+        for row in stream:
+            store.write_cell(row)
+            result.ran += 1
+            cell = by_key[row["cell_key"]]
+            if row["status"] != "ok":
+                result.failed.append(cell.label())
+            if on_cell is not None:
+                on_cell(cell, row)
+    return result

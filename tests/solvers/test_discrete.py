@@ -1,0 +1,443 @@
+"""Discrete solvers (csg, greedy, distorted-greedy, exact) against plain-Python references.
+
+The references below are written from the algorithms' definitions (DESIGN.md, the seed's
+Algorithm 1, Harshaw et al. 2019) and evaluate ``f`` only through the numpy evaluators of
+``conftest.random_instance``, never through the library's ``gains``. Each library call
+solves a whole batch of cost rows for one ``(f, k, lam)``; the references loop per row.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import torch
+
+import relax
+from solvers import Problem, make
+
+KINDS = ("coverage", "probabilistic", "facility", "tabular")
+GREEDY_VARIANTS = ("csg", "csg-lazy", "greedy", "distorted-greedy")
+DISCRETE = ("csg", "greedy", "distorted-greedy", "exact")
+HUGE_LAM = 1e6
+
+
+# ----------------------------------------------------------------------------- references
+def reference_greedy(value, w: np.ndarray, k: int, lam: float, *, cost_scale: float,
+                     distorted: bool = False, stop: bool = True) -> np.ndarray:
+    """One cost row: the greedy family of DESIGN.md, as a plain loop over elements.
+
+    At step ``i`` score every ``e`` not in ``S`` by ``alpha_i (f(S+e) - f(S)) - cost_scale
+    lam w_e`` with ``alpha_i = (1 - 1/K)^(K-i-1)`` (distorted) or 1, ``K = min(k, n)``;
+    keep the first (lowest-index) maximum; add it if its score is ``> 0``, else stop (or,
+    distorted, skip the step).
+    """
+    n = w.shape[-1]
+    budget = min(k, n)
+    chosen = np.zeros(n, dtype=bool)
+    f_chosen = 0.0  # f is normalized
+    for step in range(budget):
+        alpha = (1 - 1 / budget) ** (budget - step - 1) if distorted else 1.0
+        candidates = [e for e in range(n) if not chosen[e]]
+        if not candidates:
+            break
+        trial = np.tile(chosen, (len(candidates), 1))
+        trial[np.arange(len(candidates)), candidates] = True
+        f_trial = value(trial)
+        best_e, best_score = -1, -math.inf
+        for e, fe in zip(candidates, f_trial, strict=True):
+            score = alpha * (float(fe) - f_chosen) - cost_scale * lam * float(w[e])
+            if score > best_score:  # strict: an equal later score keeps the lower index
+                best_e, best_score = e, score
+        if best_score <= 0:
+            if stop:
+                break
+            continue
+        chosen[best_e] = True
+        f_chosen = float(value(chosen))
+    return chosen
+
+
+def reference(name: str, value, w: np.ndarray, k: int, lam: float) -> np.ndarray:
+    if name in ("csg", "csg-lazy"):
+        return reference_greedy(value, w, k, lam, cost_scale=2.0)
+    if name == "greedy":
+        return reference_greedy(value, w, k, lam, cost_scale=1.0)
+    if name == "distorted-greedy":
+        return reference_greedy(value, w, k, lam, cost_scale=1.0, distorted=True, stop=False)
+    raise AssertionError(name)
+
+
+def enumerate_best(value, W: np.ndarray, k: int, lam: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """itertools enumeration of subsets of size <= k: ``(best values, first argmax masks in
+    increasing bitmask order, all candidate masks)`` for each cost row of ``W``."""
+    n = W.shape[-1]
+    subsets = [c for r in range(min(k, n) + 1) for c in itertools.combinations(range(n), r)]
+    subsets.sort(key=lambda c: sum(1 << i for i in c))  # bitmask order
+    masks = np.zeros((len(subsets), n), dtype=bool)
+    for row, c in enumerate(subsets):
+        masks[row, list(c)] = True
+    g = value(masks)[None, :] - lam * (W @ masks.T.astype(np.float64))  # (B, subsets)
+    first = g.argmax(-1)  # numpy: first maximal index
+    return g.max(-1), masks[first], masks
+
+
+def objective(value, mask: np.ndarray, w: np.ndarray, lam: float) -> np.ndarray:
+    """Reference ``g(S) = f(S) - lam w.S`` (numpy)."""
+    return value(mask) - lam * (np.asarray(mask, dtype=np.float64) * w).sum(-1)
+
+
+# --------------------------------------------------------------------------------- suite
+@dataclass(frozen=True)
+class Case:
+    inst: object  # conftest.Instance
+    k: int
+    lam: float
+    W: np.ndarray  # (B, n) float64
+
+
+def draw_config(rng: np.random.Generator, n: int, integer: bool) -> tuple[int, float]:
+    """``(k, lam)`` covering the corners: k = 0, k >= n, lam = 0, lam huge."""
+    ks = [0, 1, int(rng.integers(1, n + 1)), n, n + 3]
+    k = ks[int(rng.choice(5, p=[0.08, 0.15, 0.5, 0.15, 0.12]))]
+    if integer:
+        lams = [0.0, 0.5, 1.0, 2.0, HUGE_LAM]
+    else:
+        lams = [0.0, float(rng.uniform(0.05, 0.5)), 1.0, float(rng.uniform(1.0, 3.0)), HUGE_LAM]
+    lam = lams[int(rng.choice(5, p=[0.15, 0.25, 0.3, 0.2, 0.1]))]
+    return k, lam
+
+
+def build_cases(random_instance, random_costs, seed: int, *, per_kind: int, n_range: tuple,
+                configs: int, rows: int, nonnegative: bool = False) -> list[Case]:
+    rng = np.random.default_rng(seed)
+    cases = []
+    for kind in KINDS:
+        for j in range(per_kind):
+            integer = j % 2 == 1
+            n = int(rng.integers(n_range[0], n_range[1] + 1))
+            m = int(rng.integers(1, 26))
+            inst = random_instance(kind, n, m, rng, integer=integer)
+            for _ in range(configs):
+                k, lam = draw_config(rng, n, integer)
+                negative = not nonnegative and rng.random() < 0.25
+                W = random_costs(inst, rng, (rows,), negative=negative)
+                cases.append(Case(inst, k, lam, W))
+    return cases
+
+
+def solve(name: str, case: Case, dtype=torch.float64) -> np.ndarray:
+    opts = {"lazy": True} if name == "csg-lazy" else {}
+    solver_name = "csg" if name == "csg-lazy" else name
+    solver = make(solver_name, Problem(case.inst.f, k=case.k, lam=case.lam), **opts)
+    x = solver(torch.from_numpy(case.W).to(dtype))
+    assert x.dtype == dtype and x.shape == case.W.shape
+    return x.to(torch.float64).numpy()
+
+
+def describe(case: Case, row: int, got: np.ndarray, want: np.ndarray) -> str:
+    return (f"{case.inst.kind} integer={case.inst.integer} n={case.inst.n} k={case.k} "
+            f"lam={case.lam} w={case.W[row].tolist()}: got {np.flatnonzero(got).tolist()}, "
+            f"expected {np.flatnonzero(want).tolist()}")
+
+
+@pytest.fixture(scope="module")
+def suite(random_instance, random_costs) -> list[Case]:
+    """4 kinds x 18 functions x 3 (k, lam) configs x 4 cost rows = 864 instances."""
+    return build_cases(random_instance, random_costs, seed=20240601, per_kind=18,
+                       n_range=(1, 12), configs=3, rows=4)
+
+
+def test_suite_covers_the_corners(suite):
+    rows = sum(c.W.shape[0] for c in suite)
+    assert rows >= 500
+    assert {c.inst.kind for c in suite} == set(KINDS)
+    assert sum(c.W.shape[0] for c in suite if c.lam == 0) >= 50
+    assert sum(c.W.shape[0] for c in suite if c.lam == HUGE_LAM) >= 30
+    assert sum(c.W.shape[0] for c in suite if c.k == 0) >= 20
+    assert sum(c.W.shape[0] for c in suite if c.k >= c.inst.n) >= 50
+    assert sum(c.W.shape[0] for c in suite if c.inst.integer) >= 250
+    assert sum(c.W.shape[0] for c in suite if (c.W < 0).any()) >= 50
+    assert sum(c.W.shape[0] for c in suite if c.inst.n == 1) >= 1
+
+
+@pytest.mark.parametrize("name", GREEDY_VARIANTS)
+def test_greedy_family_matches_reference(name, suite):
+    failures, checked = [], 0
+    for case in suite:
+        got = solve(name, case)
+        assert set(np.unique(got)) <= {0.0, 1.0}
+        for row in range(case.W.shape[0]):
+            want = reference(name, case.inst.value, case.W[row], case.k, case.lam)
+            checked += 1
+            if not np.array_equal(got[row].astype(bool), want):
+                failures.append(describe(case, row, got[row], want))
+    assert checked >= 500
+    assert not failures, f"{len(failures)}/{checked} mismatches, e.g.\n" + "\n".join(
+        failures[:5])
+
+
+@pytest.mark.parametrize("name", GREEDY_VARIANTS)
+def test_greedy_family_float32_on_exact_instances(name, suite):
+    # Integer/dyadic instances are exact in float32 too: same selections as the reference.
+    failures, checked = [], 0
+    for case in suite:
+        if not case.inst.integer or case.lam == HUGE_LAM:
+            # float32 cannot hold 2e6 * w + a dyadic gain exactly: not an exact instance
+            continue
+        got = solve(name, case, dtype=torch.float32)
+        for row in range(case.W.shape[0]):
+            want = reference(name, case.inst.value, case.W[row], case.k, case.lam)
+            checked += 1
+            if not np.array_equal(got[row].astype(bool), want):
+                failures.append(describe(case, row, got[row], want))
+    assert checked >= 200
+    assert not failures, f"{len(failures)}/{checked} mismatches, e.g.\n" + "\n".join(
+        failures[:5])
+
+
+def test_huge_lam_with_positive_costs_selects_nothing(random_instance):
+    rng = np.random.default_rng(7)
+    for kind in KINDS:
+        for integer in (False, True):
+            inst = random_instance(kind, 9, 12, rng, integer=integer)
+            w = torch.from_numpy(rng.uniform(0.01, 1.0, (5, 9)))
+            for name in DISCRETE:
+                x = make(name, Problem(inst.f, k=4, lam=1e9))(w)
+                assert torch.equal(x, torch.zeros_like(w)), (kind, name)
+
+
+@pytest.mark.parametrize("name", DISCRETE)
+def test_k_zero_selects_nothing(name, random_instance):
+    rng = np.random.default_rng(8)
+    inst = random_instance("coverage", 6, 10, rng)
+    w = torch.tensor([[-1.0] * 6, [0.0] * 6, [0.5] * 6], dtype=torch.float64)
+    x = make(name, Problem(inst.f, k=0, lam=1.0))(w)
+    assert torch.equal(x, torch.zeros_like(w))
+
+
+# ---------------------------------------------------------------------- hand examples
+def test_seed_table_example_by_hand():
+    # The seed's Table I: f(s1)=16, f(s2)=17, f(s3)=25, f(s1 s2)=21, f(s1 s3)=37,
+    # f(s2 s3)=38, f(all)=41; K = 2, lam = 1, the cost of s3 is 1.
+    f = relax.TabularFunction.seed_example()
+    problem = Problem(f, k=2, lam=1.0)
+    w = torch.tensor([[3.0, 4.2, 1.0], [3.0, 3.8, 1.0]], dtype=torch.float64)
+    # exact: g(s1 s3) = 37 - 4 = 33 vs g(s2 s3) = 38 - 5.2 = 32.8 -> {s1, s3};
+    #        33 vs 38 - 4.8 = 33.2 -> {s2, s3}.
+    assert make("exact", problem)(w).tolist() == [[1, 0, 1], [0, 1, 1]]
+    # CSG: step 1 scores 16-6, 17-8.4|7.6, 25-2 -> s3; step 2: 12-6 = 6 vs 13-8.4 | 13-7.6
+    # -> s1 in both rows (the 2x cost scaling prefers the cheaper s1).
+    assert make("csg", problem)(w).tolist() == [[1, 0, 1], [1, 0, 1]]
+    assert make("csg", problem, lazy=True)(w).tolist() == [[1, 0, 1], [1, 0, 1]]
+    # Greedy: step 2 scores 12-3 = 9 vs 13-4.2 = 8.8 | 13-3.8 = 9.2.
+    assert make("greedy", problem)(w).tolist() == [[1, 0, 1], [0, 1, 1]]
+    # Distorted, K = 2: step 0 alpha = 1/2: 8-3, 8.5-4.2|3.8, 12.5-1 -> s3; step 1 alpha = 1
+    # as greedy's step 2.
+    assert make("distorted-greedy", problem)(w).tolist() == [[1, 0, 1], [0, 1, 1]]
+
+
+@pytest.mark.parametrize("lazy", [False, True])
+def test_ties_go_to_the_lowest_index(lazy):
+    # Four identical elements covering the same two targets, and two identical ones
+    # covering a third; zero costs: every choice is a tie.
+    f = relax.WeightedCoverage([[0, 1], [0, 1], [2], [0, 1], [2], [0, 1]])
+    w = torch.zeros(2, 6, dtype=torch.float64)
+    w[1, 0] = 0.25  # element 0 costs more: the first tie-winner is element 1
+    x = make("csg", Problem(f, k=3, lam=1.0), lazy=lazy)(w)
+    assert x.tolist() == [[1, 0, 1, 0, 0, 0], [0, 1, 1, 0, 0, 0]]
+
+
+def test_distorted_greedy_never_stops_early():
+    # Step 0 (alpha = (1 - 1/2)^1 = 1/2) scores 0.5 * 2 - 1.5 < 0 for element 0, so it is
+    # skipped, not a stop; step 1 (alpha = 1) scores 2 - 1.5 > 0 and takes it.
+    f = relax.WeightedCoverage([[0, 1], [2]], weights=[1.0, 1.0, 0.1])
+    w = torch.tensor([1.5, 1.0], dtype=torch.float64)
+    problem = Problem(f, k=2, lam=1.0)
+    assert make("distorted-greedy", problem)(w).tolist() == [1, 0]
+    assert make("greedy", problem)(w).tolist() == [1, 0]
+    assert make("csg", problem)(w).tolist() == [0, 0]  # 2 - 3 <= 0: stop at once
+
+
+def test_negative_costs_are_accepted():
+    # With a huge lam the negative-cost elements dominate every score; at most k of them.
+    f = relax.WeightedCoverage([[0], [1], [0, 1], [2], [3]])
+    w = torch.tensor([[0.5, -1.0, 0.5, -2.0, 0.5], [-1.0, 1.0, 1.0, 1.0, 1.0]],
+                     dtype=torch.float64)
+    problem = Problem(f, k=2, lam=1e6)
+    for name in DISCRETE:
+        x = make(name, problem)(w)
+        assert x.tolist() == [[0, 1, 0, 1, 0], [1, 0, 0, 0, 0]], name
+    # The objective accepts them too.
+    assert float(problem.value(torch.tensor([0, 1, 0, 1, 0.0], dtype=torch.float64),
+                               w[0])) == pytest.approx(2 + 3e6)
+
+
+# -------------------------------------------------------------- guarantees and exact
+@pytest.fixture(scope="module")
+def small_suite(random_instance, random_costs) -> list[Case]:
+    """n <= 10, non-negative costs: 4 kinds x 14 functions x 2 configs x 3 rows = 336."""
+    return build_cases(random_instance, random_costs, seed=777, per_kind=14,
+                       n_range=(1, 10), configs=2, rows=3, nonnegative=True)
+
+
+def test_exact_matches_itertools_enumeration(small_suite):
+    failures, checked = [], 0
+    for case in small_suite:
+        value = case.inst.value
+        got = solve("exact", case)
+        best, first, _ = enumerate_best(value, case.W, case.k, case.lam)
+        got_val = objective(value, got.astype(bool), case.W, case.lam)
+        for row in range(case.W.shape[0]):
+            checked += 1
+            ok = got[row].sum() <= case.k and math.isclose(
+                got_val[row], best[row], rel_tol=1e-9, abs_tol=1e-9)
+            # Exact data: equal values are exactly equal, and the documented winner is the
+            # first maximum in increasing bitmask order.
+            if case.inst.integer and ok:
+                ok = np.array_equal(got[row].astype(bool), first[row])
+            if not ok:
+                failures.append(describe(case, row, got[row], first[row])
+                                + f" value {got_val[row]} vs best {best[row]}")
+    assert checked >= 300
+    assert not failures, f"{len(failures)}/{checked} mismatches, e.g.\n" + "\n".join(
+        failures[:5])
+
+
+@pytest.mark.parametrize(("name", "ratio"), [("csg", 0.5), ("distorted-greedy", 1 - 1 / math.e)])
+def test_approximation_guarantee_against_exact(name, ratio, small_suite):
+    # f(S) - lam c(S) >= ratio f(OPT) - lam c(OPT), OPT = exact's set (lam folded into c).
+    failures, checked = [], 0
+    for case in small_suite:
+        value = case.inst.value
+        S = solve(name, case).astype(bool)
+        opt = solve("exact", case).astype(bool)
+        lhs = objective(value, S, case.W, case.lam)
+        rhs = ratio * value(opt) - case.lam * (opt * case.W).sum(-1)
+        best = objective(value, opt, case.W, case.lam)
+        for row in range(case.W.shape[0]):
+            checked += 1
+            tol = 1e-9 * (1 + abs(rhs[row]))
+            if lhs[row] < rhs[row] - tol or lhs[row] > best[row] + tol:
+                failures.append(describe(case, row, S[row], opt[row])
+                                + f" g(S) = {lhs[row]}, bound {rhs[row]}, g(OPT) = {best[row]}")
+    assert checked >= 300
+    assert not failures, f"{len(failures)}/{checked} violations, e.g.\n" + "\n".join(
+        failures[:5])
+
+
+@pytest.mark.parametrize("chunk", [1, 5, 64])
+def test_exact_chunking_does_not_change_the_answer(chunk, random_instance, random_costs):
+    rng = np.random.default_rng(11)
+    for kind in KINDS:
+        inst = random_instance(kind, 7, 9, rng, integer=True)
+        W = torch.from_numpy(random_costs(inst, rng, (6,)))
+        problem = Problem(inst.f, k=3, lam=1.0)
+        assert torch.equal(make("exact", problem, chunk=chunk)(W), make("exact", problem)(W))
+
+
+def test_exact_refuses_more_than_25_elements():
+    f = relax.WeightedCoverage([[i % 3] for i in range(26)])
+    with pytest.raises(ValueError, match="26"):
+        make("exact", Problem(f, k=2, lam=1.0))
+    make("exact", Problem(relax.WeightedCoverage([[i % 3] for i in range(25)]), k=2))
+
+
+# ------------------------------------------------------------------------------- lazy
+def test_lazy_equals_eager_on_many_instances(random_instance, random_costs):
+    rng = np.random.default_rng(99)
+    checked = 0
+    for kind in KINDS:
+        for j in range(16):
+            integer = j % 4 != 0  # mostly exact data: many ties
+            n = int(rng.integers(2, 13))
+            inst = random_instance(kind, n, int(rng.integers(1, 20)), rng, integer=integer)
+            k, lam = draw_config(rng, n, integer)
+            W = torch.from_numpy(random_costs(inst, rng, (8,), negative=j % 3 == 0))
+            problem = Problem(inst.f, k=k, lam=lam)
+            eager = make("csg", problem)(W)
+            lazy = make("csg", problem, lazy=True)(W)
+            assert torch.equal(lazy, eager), (kind, integer, n, k, lam, W.tolist())
+            checked += W.shape[0]
+    assert checked >= 500
+
+
+def test_lazy_with_duplicated_elements():
+    # Duplicated elements make the lazy bounds tie with fresh gains all the time.
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        base = [sorted(rng.choice(8, size=int(rng.integers(1, 4)), replace=False).tolist())
+                for _ in range(4)]
+        rows = [base[int(i)] for i in rng.integers(0, 4, 10)]
+        f = relax.WeightedCoverage(rows, weights=rng.integers(1, 3, 8).astype(float),
+                                  num_targets=8)
+        W = torch.from_numpy(rng.integers(0, 2, (6, 10)).astype(float))
+        for k in (1, 3, 10):
+            problem = Problem(f, k=k, lam=0.5)
+            assert torch.equal(make("csg", problem, lazy=True)(W), make("csg", problem)(W))
+
+
+# ------------------------------------------------------------- batching, dtype, device
+SOLVER_VARIANTS = [("csg", {}), ("csg", {"lazy": True}), ("greedy", {}),
+                   ("distorted-greedy", {}), ("exact", {})]
+
+
+@pytest.mark.parametrize(("name", "opts"), SOLVER_VARIANTS)
+def test_batched_equals_per_row(name, opts, random_instance, random_costs):
+    rng = np.random.default_rng(3)
+    for kind in KINDS:
+        inst = random_instance(kind, 8, 10, rng, integer=kind != "probabilistic")
+        problem = Problem(inst.f, k=3, lam=0.5)
+        solver = make(name, problem, **opts)
+        W = torch.from_numpy(random_costs(inst, rng, (2, 3), negative=True))
+        batched3 = solver(W)
+        batched2 = solver(W.reshape(6, 8))
+        assert batched3.shape == (2, 3, 8) and batched2.shape == (6, 8)
+        per_row = torch.stack([solver(row) for row in W.reshape(6, 8)])
+        strided = W.reshape(6, 8).T.contiguous().T  # same values, non-contiguous
+        assert not strided.is_contiguous()
+        assert torch.equal(solver(strided), per_row), (name, kind)
+        assert torch.equal(batched2, per_row), (name, kind)
+        assert torch.equal(batched3.reshape(6, 8), per_row), (name, kind)
+        assert all(solver(row).shape == (8,) for row in W.reshape(6, 8))
+
+
+@pytest.mark.parametrize(("name", "opts"), SOLVER_VARIANTS)
+@pytest.mark.parametrize("dtype", [torch.float16, torch.float32, torch.float64])
+def test_output_is_01_with_the_costs_dtype_and_device(name, opts, dtype, random_instance):
+    rng = np.random.default_rng(4)
+    inst = random_instance("coverage", 7, 9, rng, integer=True)
+    # Small integer costs: exact in half precision, so every dtype gives the same sets.
+    W64 = torch.from_numpy(rng.integers(0, 4, (5, 7)).astype(np.float64))
+    solver = make(name, Problem(inst.f, k=3, lam=0.5), **opts)
+    x = solver(W64.to(dtype))
+    assert x.dtype == dtype and x.device == W64.device and x.shape == W64.shape
+    assert bool(((x == 0) | (x == 1)).all())
+    assert bool((x.sum(-1) <= 3).all())
+    assert torch.equal(x.to(torch.float64), solver(W64))
+    assert not x.requires_grad
+
+
+def test_no_gradient_even_when_costs_require_grad():
+    f = relax.WeightedCoverage([[0], [1], [0, 1]])
+    w = torch.tensor([0.1, 0.2, 0.3], requires_grad=True)
+    for name in DISCRETE:
+        x = make(name, Problem(f, k=2, lam=1.0))(w)
+        assert not x.requires_grad and x.grad_fn is None, name
+
+
+@pytest.mark.parametrize("name", DISCRETE)
+def test_solution_value_is_reported_by_problem(name, random_instance, random_costs):
+    # problem.value on the returned masks equals the numpy objective.
+    rng = np.random.default_rng(12)
+    inst = random_instance("facility", 6, 8, rng)
+    W = random_costs(inst, rng, (4,))
+    problem = Problem(inst.f, k=2, lam=0.7)
+    x = make(name, problem)(torch.from_numpy(W))
+    got = problem.value(x, torch.from_numpy(W)).numpy()
+    np.testing.assert_allclose(got, objective(inst.value, x.numpy().astype(bool), W, 0.7),
+                               rtol=1e-12, atol=1e-12)
