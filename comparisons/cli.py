@@ -30,6 +30,12 @@ def _parse_list(key: str, tp: type, text: str) -> Any:
     values = []
     for part in text.split(","):
         part = part.strip()
+        if tp is bool:
+            if part.lower() not in ("true", "false", "1", "0"):
+                raise click.UsageError(f"--{key.replace('_', '-')}: expected true or false, "
+                                       f"got {part!r}")
+            values.append(part.lower() in ("true", "1"))
+            continue
         try:
             values.append(tp(part) if tp is not str else part)
         except ValueError:

@@ -53,6 +53,7 @@ CELL_KEYS: dict[str, tuple[type, Any]] = {
     "mse_weight": (float, 0.0),
     "seed": (int, 0),
     "instance_seed": (int, 0),
+    "scale_output": (bool, True),
     "threads": (int, 1),
 }
 # Keys that shape how a run executes, not what it computes (excluded from the identity).

@@ -194,15 +194,18 @@ def e3_cell(*, n_train: int, model: str = "nn1", loss: str = "mse", solver: str 
             n: int = 15, k: int = 5, lam: float = 1.0, d: int = 6, degree: int = 4,
             noise: float = 0.5, n_val: int = 200, n_test: int = 1000, epochs: int = 30,
             batch_size: int = 32, lr: float = 1e-2, mse_weight: float = 0.0,
-            instance_seed: int = 0) -> Record:
+            instance_seed: int = 0, scale_output: bool = True) -> Record:
     """E3: train one predictor and score its test decisions; one flat record.
 
     The scenario and cost map depend on ``instance_seed`` only; ``seed`` draws the data
-    and initializes the model, so seeds differ in data, not in the task.
+    and initializes the model, so seeds differ in data, not in the task. With
+    ``scale_output`` the predictor's softplus output is multiplied by the training costs'
+    per-route mean (computed from the training split only), for MSE and DOL alike.
     """
     problem, cost_map = setting(kind, n, k, float(lam), d, degree, float(noise), instance_seed)
     data = make_dataset(cost_map, n_train, n_val=n_val, n_test=n_test, seed=seed)
-    net = make_model(model, d, n, seed=seed)
+    net = make_model(model, d, n, seed=seed,
+                     output_scale=data.train.w.mean(0) if scale_output else None)
     opts = dict(solver_options or {})
     if loss == "dol" and solver is not None and "seed" not in opts and any(
             name == "seed" for name, _, _ in options_of(solver)):

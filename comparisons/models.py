@@ -17,8 +17,19 @@ __all__ = ["MODELS", "make_model"]
 MODELS: dict[str, tuple[int, ...]] = {"linear": (), "nn1": (40,), "nn2": (40, 40)}
 
 
-def make_model(name: str, d: int, n: int, seed: int = 0, hidden: int | None = None
-               ) -> nn.Module:
+class _Scaled(nn.Module):
+    """Multiply a non-negative output by a fixed per-cost scale (a buffer, not trained)."""
+
+    def __init__(self, scale: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("scale", scale.detach().clone())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.scale
+
+
+def make_model(name: str, d: int, n: int, seed: int = 0, hidden: int | None = None,
+               output_scale: torch.Tensor | None = None) -> nn.Module:
     """Build the predictor ``name`` with weights initialized from ``seed``.
 
     Args:
@@ -26,6 +37,9 @@ def make_model(name: str, d: int, n: int, seed: int = 0, hidden: int | None = No
         d: context dimension; n: number of costs to predict.
         seed: initialization seed (the global RNG is left untouched).
         hidden: width of the hidden layers (default 40, as in the seed).
+        output_scale: optional ``(n,)`` positive scale multiplying the softplus output,
+            typically the training costs' mean, so that an untrained network already
+            predicts costs of the right magnitude (softplus(0) * scale ~ 0.7 * mean).
     """
     if name not in MODELS:
         raise ValueError(f"model: expected one of {', '.join(MODELS)}, got {name!r}")
@@ -37,6 +51,11 @@ def make_model(name: str, d: int, n: int, seed: int = 0, hidden: int | None = No
         if i < len(widths) - 2:
             layers.append(nn.ReLU())
     layers.append(nn.Softplus())
+    if output_scale is not None:
+        scale = torch.as_tensor(output_scale, dtype=torch.float32)
+        if scale.shape != (n,) or not bool((scale > 0).all() & torch.isfinite(scale).all()):
+            raise ValueError(f"output_scale: expected ({n},) positive finite values")
+        layers.append(_Scaled(scale))
     model = nn.Sequential(*layers)
     gen = torch.Generator().manual_seed(int(seed))
     with torch.no_grad():
