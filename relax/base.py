@@ -25,8 +25,12 @@ from relax.validation import as_mask, as_point, check_positive_int
 __all__ = ["NotSupportedError", "SetFunction"]
 
 
-class NotSupportedError(NotImplementedError):
-    """A relaxation was requested from a function that does not provide it."""
+class NotSupportedError(NotImplementedError, ValueError):
+    """A relaxation was requested from a function that does not provide it.
+
+    Also a ``ValueError``: asking for it is a bad argument (the wrong function for the
+    solver), and callers that catch bad input by ``ValueError`` see it.
+    """
 
 
 class SetFunction(ABC):

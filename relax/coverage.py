@@ -141,7 +141,7 @@ class ProbabilisticCoverage(_TargetProducts):
     has_concave_relaxation = True
 
     def __init__(self, probs: object, weights: object = None) -> None:
-        e, t, v, n, m = read_entries(probs, "probs")
+        e, t, v, n, m = read_entries(probs, "probs", index_lists=False)
         if v.size and (v.min() < 0 or v.max() > 1):
             raise ValueError(f"probs: probabilities must lie in [0, 1], got min {v.min():.6g} "
                              f"and max {v.max():.6g}")

@@ -43,7 +43,7 @@ class FacilityLocation(SetFunction):
     has_lp_relaxation = True
 
     def __init__(self, similarity: object) -> None:
-        e, t, v, n, m = read_entries(similarity, "similarity")
+        e, t, v, n, m = read_entries(similarity, "similarity", index_lists=False)
         if v.size and v.min() < 0:
             raise ValueError(f"similarity: must be non-negative, found {v.min():.6g}")
         super().__init__(n)

@@ -16,9 +16,19 @@ import torch
 __all__ = ["read_entries", "read_weights"]
 
 
-def read_entries(matrix: object, name: str, num_targets: int | None = None
+def read_entries(matrix: object, name: str, num_targets: int | None = None,
+                 index_lists: bool = True
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
-    """Return ``(elements, targets, values, n, m)`` for an ``(n, m)`` matrix-like input."""
+    """Return ``(elements, targets, values, n, m)`` for an ``(n, m)`` matrix-like input.
+
+    With ``index_lists=False`` (probabilities, similarities) nested lists are read as a
+    dense matrix instead of as lists of target indices.
+    """
+    if not index_lists and isinstance(matrix, Sequence) and not isinstance(matrix, str | bytes):
+        try:
+            matrix = np.asarray(matrix, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise TypeError(f"{name}: expected a numeric (n, m) matrix") from None
     if sp.issparse(matrix):
         coo = sp.coo_array(matrix, copy=True)
         if coo.ndim != 2:
