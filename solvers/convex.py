@@ -47,16 +47,16 @@ is summed here.
 
 (lp on ProbabilisticCoverage: 2.5 / 1.5 / 1.0 with CLARABEL, 4.3 / 1.5 / 2.9 with SCS 1e-8.)
 CLARABEL is the default: the fastest, and no failed row in a sweep of ~3,300 rows (random
-coverage, probabilistic coverage and facility instances, n = 5..60, every k, lam in
-[0.3, 3], some negative costs), nor did SCS at 1e-6 or 1e-8. Its answers sit ~1e-5..1e-4
-from the exact optimum on degenerate (piecewise-linear) programs: an interior point stops
-near the optimal face, while SCS ends on an exactly complementary point. CLARABEL cannot be
-tightened much (at 1e-10 it returns AlmostSolved on many rows, rejected as inaccurate), so
-for high accuracy use ``solver="SCS"`` (default eps 1e-8). SCS at its own default 1e-4
-(also what cvxpylayers' stock diffcp path runs, ECOS being absent) is off by ~1e-3 in ``x``,
-up to 16% in the gradient, and its stock path returns bound violations of ~5e-4.
-Gradients of CLARABEL and SCS 1e-8 agree to ~1e-5 (lp) and ~3e-4 (concave). Most of the
-concave forward time is diffcp's derivative set-up, skipped without gradient tracking.
+coverage, probabilistic coverage and facility instances, n = 5..60, every k, lam in [0.3,
+3], some negative costs, gamma 0.1 and 1), nor did SCS at 1e-6 or 1e-8. Its answers sit
+~1e-5..1e-4 from the exact optimum on degenerate (piecewise-linear) programs: an interior
+point stops near the optimal face, while SCS ends on an exactly complementary point.
+CLARABEL cannot be tightened much (at 1e-10 it returns AlmostSolved on many rows, rejected
+as inaccurate), so for high accuracy use ``solver="SCS"`` (default eps 1e-8). SCS at its own
+default 1e-4 (also what cvxpylayers' stock diffcp path runs, ECOS being absent) is off by
+~1e-3 in ``x``, up to 16% in the gradient, and its stock path returns bound violations of
+~5e-4. Gradients of CLARABEL and SCS 1e-8 agree to ~1e-5 (lp) and ~3e-4 (concave). Most of
+the concave forward time is diffcp's derivative set-up, skipped without gradient tracking.
 
 Reference: Wilder, Dilkina, Tambe, "Melding the data-decisions pipeline: decision-focused
 learning for combinatorial optimization", AAAI 2019; Agrawal, Amos, Barratt, Boyd, Diamond,

@@ -13,7 +13,7 @@ def test_readme_python_blocks_run() -> None:
     assert blocks
     namespace: dict = {}
     for block in blocks:
-        exec(compile(block, str(README), "exec"), namespace)  # noqa: S102
+        exec(compile(block, str(README), "exec"), namespace)
 
 
 def test_quick_start_is_two_commands_install_run_and_test() -> None:
