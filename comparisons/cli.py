@@ -172,6 +172,7 @@ def experiment_cmd(which: str, run_dir: Path | None, instances: int, tau: float 
     from comparisons.store import ResultStore
 
     run_dir = run_dir or Path("runs") / which
+    start = time.perf_counter()
     if which == "e1":
         params = {"instances": instances, "tau": tau, "seed": seed}
         try:
@@ -186,6 +187,7 @@ def experiment_cmd(which: str, run_dir: Path | None, instances: int, tau: float 
                                      tau=params["tau"])
         except (TypeError, ValueError) as err:
             raise click.UsageError(str(err)) from None
+    params["wall_seconds"] = round(time.perf_counter() - start, 1)
     write_experiment_manifest(run_dir, which.upper(), params)
     with ResultStore(run_dir / "results.sqlite") as store:
         store.write_records(which.upper(), records)

@@ -86,7 +86,7 @@ class Cell:
 
     @property
     def key(self) -> str:
-        """Stable identity: a hash of the parameters and the solver's options."""
+        """A stable identity, hashed from the parameters and the solver's options."""
         blob = json.dumps({"params": self.params, "solver_options": self.solver_options},
                           sort_keys=True)
         return hashlib.sha1(blob.encode()).hexdigest()[:16]

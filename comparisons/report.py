@@ -84,11 +84,17 @@ def _runtime_rows(ok: list[dict[str, Any]]) -> list[list[str]]:
     return out
 
 
-def _footer(run_dir: Path, rows: list[dict[str, Any]]) -> str:
+def _footer(run_dir: Path, rows: list[dict[str, Any]], experiment: str | None = None) -> str:
     path = run_dir / "manifest.json"
     info = json.loads(path.read_text()) if path.exists() else {}
+    if experiment is not None:
+        params = dict(info.get("experiments", {}).get(experiment, {}))
+        seconds = params.pop("wall_seconds", None)
+        info["run"] = params
+        rows = []
+        wall_text = "n/a" if seconds is None else f"{seconds:.0f} s"
     times = [(r.get("started_at"), r.get("finished_at")) for r in rows if r.get("started_at")]
-    wall = "n/a"
+    wall = wall_text if experiment is not None else "n/a"
     if times:
         start = min(dt.datetime.fromisoformat(a) for a, _ in times)
         end = max(dt.datetime.fromisoformat(b) for _, b in times if b)
@@ -101,7 +107,7 @@ def _footer(run_dir: Path, rows: list[dict[str, Any]]) -> str:
         f"Python {machine.get('python', '?')}",
         f"- versions: {versions or 'n/a'}",
         f"- git commit: {info.get('git_commit') or 'n/a'}",
-        f"- run: {info.get('run', {})}",
+        f"- {'parameters' if experiment else 'run'}: {info.get('run', {})}",
         f"- wall time: {wall}", ""])
 
 
@@ -145,7 +151,7 @@ def _e3(ok: list[dict[str, Any]], out: Path, footer: str) -> Path:
         ax.legend(fontsize=8)
         excluded = sorted({r["n_excluded"] for r in rows_m})
         seeds = sorted({r["seed"] for r in rows_m})
-        sections.append(f"### {model}\n\n" + _table(["n_train", *solvers], body) +
+        sections.append(f"## {model}\n\n" + _table(["n_train", *solvers], body) +
                         f"\n\nMean ± std over {len(seeds)} seed(s) of each cell's mean test "
                         f"regret. Test samples whose CSG value on true costs is <= 0 are "
                         f"excluded from the normalized regret (per cell: "
@@ -305,7 +311,7 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> list
             pages.append(_runtime(ok, out, footer))
             store.export_csv(out / "results.csv")
         if "E1" in store.experiments():
-            pages.append(_e1(store.records("E1"), out, _footer(run_dir, [])))
+            pages.append(_e1(store.records("E1"), out, _footer(run_dir, [], "E1")))
         if "E2" in store.experiments():
-            pages.append(_e2(store.records("E2"), out, _footer(run_dir, [])))
+            pages.append(_e2(store.records("E2"), out, _footer(run_dir, [], "E2")))
     return pages

@@ -202,7 +202,7 @@ class MonteCarlo(SetFunction):
 
     @property
     def generator(self) -> torch.Generator | None:
-        """The generator the samples are drawn from (``None``: torch's global one)."""
+        """The generator the samples are drawn from, or ``None`` for torch's global one."""
         return self._generator
 
     # ------------------------------------------------------------------ contract

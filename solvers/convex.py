@@ -28,11 +28,11 @@ gradient, so the output is feasible to rounding.
 
 Solver choice (the ``solver`` option), measured on this repository's 2-core CPU machine:
 n=15, m=60, k=5, lam=1, gamma=1, one batch of 64 rows, CPU ms per row (single thread),
-median of 3; ``|x - ref|`` is the largest error, over both programs, against cvxpy's
+median of 3; "max error" is the largest error, over both programs, against cvxpy's
 own solve of the same program at SCS eps 1e-10:
 
 ===========================  =======================  =======================  =========
-solver                       lp, WeightedCoverage     concave, ProbCoverage    |x - ref|
+solver                       lp, WeightedCoverage     concave, ProbCoverage    max error
                              fwd / bwd / no-grad fwd  fwd / bwd / no-grad fwd
 ===========================  =======================  =======================  =========
 CLARABEL tol 1e-8 (default)  2.2 / 1.2 / 1.0          13.8 / 6.1 / 2.5         5e-5
@@ -84,7 +84,8 @@ from solvers.base import Solver, SolverError
 from solvers.problem import Problem
 from solvers.registry import register
 
-__all__ = ["ConcaveRelaxationSolver", "ConvexRelaxationSolver", "LPRelaxationSolver"]
+__all__ = ["ConcaveRelaxationSolver", "ConvexOptions", "ConvexRelaxationSolver",
+           "LPRelaxationSolver"]
 
 # Solver tolerance when ``eps`` is not given. CLARABEL's own defaults are 1e-8; SCS's own
 # default (1e-4) leaves x off by ~1e-3 and gradients by up to 16%, so it is tightened.

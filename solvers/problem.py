@@ -52,7 +52,7 @@ class Problem:
 
     @property
     def budget(self) -> int:
-        """The number of greedy steps: ``min(k, n)``."""
+        """The number of greedy steps, ``min(k, n)``."""
         return min(self.k, self.f.n)
 
     def check_costs(self, w: Any, name: str = "w") -> torch.Tensor:
