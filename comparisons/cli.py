@@ -74,14 +74,20 @@ def solvers_cmd() -> None:
 def _progress(quiet: bool, name: str) -> Any:
     from tqdm import tqdm
 
-    def wrap(stream: Iterable[Any], total: int) -> Iterator[Any]:
-        bar = tqdm(total=total, desc=name, unit="cell", disable=quiet, file=sys.stderr,
+    def wrap(stream: Iterable[Any], cells: list[Any], in_order: bool) -> Iterator[Any]:
+        bar = tqdm(total=len(cells), desc=name, unit="cell", disable=quiet, file=sys.stderr,
                    dynamic_ncols=True)
+        if in_order and cells:
+            bar.set_postfix_str(f"running {cells[0].label()}")
         try:
-            for row in stream:
+            for done, row in enumerate(stream, start=1):
                 bar.update(1)
-                bar.set_postfix_str(f"{row['model']}/{row['solver']}/n={row['n_train']}"
-                                    f"/seed={row['seed']} {row['status']}")
+                last = (f"{row['model']}/{row['solver']}/n_train={row['n_train']}"
+                        f"/seed={row['seed']} {row['status']}")
+                if in_order and done < len(cells):
+                    bar.set_postfix_str(f"running {cells[done].label()} (last: {last})")
+                else:
+                    bar.set_postfix_str(f"last: {last}")
                 yield row
         finally:
             bar.close()

@@ -200,13 +200,15 @@ class SweepResult:
 
 def run_sweep(config: SweepConfig, run_dir: str | Path, *,
               on_cell: Callable[[Cell, dict[str, Any]], None] | None = None,
-              progress: Callable[[Iterable[Any], int], Iterable[Any]] | None = None
+              progress: Callable[[Iterable[Any], list[Cell], bool], Iterable[Any]] | None = None
               ) -> SweepResult:
     """Run the missing cells of ``config`` into ``run_dir`` (see module docstring).
 
     Args:
         on_cell: called after each stored row (cell, row), e.g. to update a progress bar.
-        progress: optional wrapper around the result stream (``tqdm``-like).
+        progress: optional wrapper around the result stream (``tqdm``-like), called as
+            ``progress(stream, cells_to_run, in_order)``; ``in_order`` is true when cells
+            finish in the order given (the local executor), so the next one is running.
     """
     run_dir = Path(run_dir)
     _check_manifest(run_dir, config)
@@ -220,7 +222,7 @@ def run_sweep(config: SweepConfig, run_dir: str | Path, *,
                  for c in todo]
         stream = EXECUTORS[config.run["executor"]](run_cell, items, config)
         if progress is not None:
-            stream = progress(stream, len(items))
+            stream = progress(stream, todo, config.run["executor"] == "local")
         for row in stream:
             store.write_cell(row)
             result.ran += 1
