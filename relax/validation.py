@@ -17,6 +17,7 @@ import torch
 __all__ = [
     "as_mask",
     "as_point",
+    "as_trusted_point",
     "check_finite",
     "check_positive_int",
     "check_real",
@@ -86,6 +87,22 @@ def as_point(x: object, n: int, name: str = "x") -> torch.Tensor:
             f"and max {float(t.max()):.6g}"
         )
     return t
+
+
+def as_trusted_point(x: object, n: int, name: str = "x") -> torch.Tensor:
+    """A point the caller vouches for: type and shape are checked, values are not.
+
+    For solvers evaluating points they generated from validated costs (``check=False`` on
+    the set-function methods): the value checks of :func:`as_point` reduce the whole
+    tensor and synchronize with the device, once per call, which dominates small
+    problems. Nothing here reads the tensor's values.
+    """
+    if not isinstance(x, torch.Tensor):
+        return as_point(x, n, name)
+    _check_last_dim(x, n, name)
+    if not x.is_floating_point():
+        return as_point(x, n, name)
+    return x
 
 
 def check_real(value: object, name: str, *, minimum: float | None = None,

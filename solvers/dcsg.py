@@ -15,6 +15,12 @@ which keeps ``s`` in ``[0, 1]^n`` and ``sum(s) <= k``. Without noise, as ``tau -
 each step is CSG's argmax and ``s_k`` is CSG's 0/1 selection. With ``f.gains`` in closed
 form a step costs one gains evaluation, O(nnz), instead of the seed's 2^n enumeration.
 
+The forward runs without an autograd graph and the backward goes through the ``k``
+steps by hand (``_UnrolledDCSG``), with ``f.gains_vjp`` for the gains' derivative
+(closed form for coverage): recording every step's few dozen small ops costs more than
+the steps themselves on small problems. :func:`unroll` is the recorded reference, used
+for Monte Carlo gains (fresh samples per call) and for double backward.
+
 Reference: the seed, Section "Differentiable-Cost-Scaled Greedy (D-CSG) Algorithm";
 Jang, Gu, Poole, "Categorical reparameterization with Gumbel-softmax", ICLR 2017.
 """
@@ -22,13 +28,15 @@ Jang, Gu, Poole, "Categorical reparameterization with Gumbel-softmax", ICLR 2017
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import torch
 
 from solvers.base import Solver
+from solvers.problem import Problem
 from solvers.registry import register
 
-__all__ = ["DifferentiableCSG", "gumbel_noise"]
+__all__ = ["DifferentiableCSG", "gumbel_noise", "unroll"]
 
 
 def gumbel_noise(uniform: torch.Tensor) -> torch.Tensor:
@@ -72,18 +80,120 @@ class DifferentiableCSG(Solver):
         return self.training if self.options.noise is None else self.options.noise
 
     def _solve(self, w: torch.Tensor) -> torch.Tensor:
-        f, lam, tau = self.problem.f, self.problem.lam, self.options.tau
-        noise = self._use_noise()
-        s = torch.zeros_like(w)
-        stop = torch.zeros(w.shape[:-1] + (1,), dtype=w.dtype, device=w.device)
-        for _ in range(self.problem.budget):
-            gains = f.gains(s) - 2 * lam * w * (1 - s)
-            logits = torch.cat([gains, stop], dim=-1)
-            if noise:
-                logits = logits + gumbel_noise(self.random(logits.shape, logits))
-            p = torch.softmax(logits / tau, dim=-1)
-            if self.options.hard:
-                one_hot = torch.zeros_like(p).scatter(-1, p.argmax(-1, keepdim=True), 1.0)
-                p = one_hot - p.detach() + p
-            s = s + p[..., :-1] * (1 - s)
+        f = self.problem.f
+        noise = self._noise(w) if self._use_noise() else None
+        if not f.exact_multilinear:
+            # Sampled gains differ from call to call: a hand-written backward would have
+            # to re-draw them, so the graph is recorded instead.
+            return unroll(self.problem, w, self.options.tau, self.options.hard, noise)
+        if not (w.requires_grad and torch.is_grad_enabled()):
+            with torch.no_grad():
+                return _forward(self.problem, w, self.options.tau, self.options.hard, noise)[0]
+        return _UnrolledDCSG.apply(w, self.problem, self.options.tau, self.options.hard, noise,
+                                   [])
+
+    def _noise(self, w: torch.Tensor) -> list[torch.Tensor]:
+        """Gumbel noise for each step's logits ``(..., n + 1)``, drawn up front."""
+        shape = w.shape[:-1] + (w.shape[-1] + 1,)
+        return [gumbel_noise(self.random(shape, w)) for _ in range(self.problem.budget)]
+
+
+def _step(gains: torch.Tensor, s: torch.Tensor, penalty: torch.Tensor, stop: torch.Tensor,
+          tau: float, hard: bool, noise: torch.Tensor | None
+          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One D-CSG step from the gains at ``s``: ``(s_next, p, q)``, ``q`` the choice used."""
+    rest = torch.rsub(s, 1)  # 1 - s, without the Python operator wrapper (hot loop)
+    logits = torch.cat([gains - penalty * rest, stop], dim=-1)
+    if noise is not None:
+        logits = logits + noise
+    p = torch.softmax(logits / tau, dim=-1)
+    q = p
+    if hard:
+        one_hot = torch.zeros_like(p).scatter(-1, p.argmax(-1, keepdim=True), 1.0)
+        q = one_hot - p.detach() + p  # straight-through: one-hot forward, softmax backward
+    return s + q[..., :-1] * rest, p, q
+
+
+def unroll(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
+           noise: list[torch.Tensor] | None = None) -> torch.Tensor:
+    """D-CSG recorded by autograd (differentiable to any order): the reference path."""
+    f = problem.f
+    penalty = 2 * problem.lam * w
+    s = torch.zeros_like(w)
+    stop = torch.zeros(w.shape[:-1] + (1,), dtype=w.dtype, device=w.device)
+    for i in range(problem.budget):
+        gains = f.gains(s, check=False)
+        s, _, _ = _step(gains, s, penalty, stop, tau, hard, None if noise is None else noise[i])
+    return s
+
+
+def _forward(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
+             noise: list[torch.Tensor] | None) -> tuple[torch.Tensor, list[Any]]:
+    """D-CSG without a graph; returns ``s_k`` and, per step, what the backward needs."""
+    f = problem.f
+    penalty = 2 * problem.lam * w
+    s = torch.zeros_like(w)
+    stop = torch.zeros(w.shape[:-1] + (1,), dtype=w.dtype, device=w.device)
+    tape = []
+    for i in range(problem.budget):
+        gains, vjp = f.gains_vjp(s, check=False)
+        s_next, p, q = _step(gains, s, penalty, stop, tau, hard,
+                             None if noise is None else noise[i])
+        tape.append((s, p, q, vjp))
+        s = s_next
+    return s, tape
+
+
+class _UnrolledDCSG(torch.autograd.Function):
+    """D-CSG with a hand-written backward through its ``k`` steps.
+
+    Recording every step costs a graph of a few dozen small ops per step; the backward of
+    ``s' = s + q (1 - s)``, ``q = softmax(([d, 0] + G) / tau)``, ``d = gains(s) - 2 lam w (1 - s)``
+    is short in closed form:
+
+        dq = g' (1 - s),   dz = p (dq - <p, dq>) / tau   (the stop logit is constant),
+        g_s = g' (1 - q) + vjp_gains(s)(dz) + 2 lam w dz,   g_w += -2 lam dz (1 - s),
+
+    with ``vjp_gains`` from ``f.gains_vjp`` (closed form for coverage). ``hard=True``
+    uses the one-hot ``q`` in ``g' (1 - q)`` and the softmax ``p`` in ``dz`` (straight-
+    through). A double backward (``create_graph=True``) replays the recorded path
+    :func:`unroll` with the same noise, so higher derivatives stay exact.
+    """
+
+    @staticmethod
+    def forward(w: torch.Tensor, problem: Problem, tau: float, hard: bool,
+                noise: list[torch.Tensor] | None, box: list[Any]) -> torch.Tensor:
+        s, tape = _forward(problem, w, tau, hard, noise)
+        box.append(tape)  # handed to setup_context (forward has no ctx)
         return s
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: torch.Tensor) -> None:
+        w, problem, tau, hard, noise, box = inputs
+        ctx.problem, ctx.tau, ctx.hard, ctx.noise = problem, tau, hard, noise
+        ctx.tape = box.pop()
+        ctx.save_for_backward(w)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        (w,) = ctx.saved_tensors
+        problem, tau, hard, noise = ctx.problem, ctx.tau, ctx.hard, ctx.noise
+        if torch.is_grad_enabled():  # create_graph=True: replay the recorded path
+            with torch.enable_grad():
+                x = unroll(problem, w, tau, hard, noise)
+                (gw,) = torch.autograd.grad(x, w, grad, create_graph=True)
+            return gw, None, None, None, None, None
+        with torch.no_grad():
+            tape = ctx.tape
+            lam2 = 2 * problem.lam
+            penalty = lam2 * w
+            gs = grad.to(w.dtype)
+            gw = torch.zeros_like(w)
+            for s, p, q, vjp in reversed(tape):
+                rest = torch.rsub(s, 1)
+                pn = p[..., :-1]
+                dq = gs * rest
+                dz = pn * (dq - (pn * dq).sum(-1, keepdim=True)) / tau
+                gs = gs * torch.rsub(q[..., :-1], 1) + vjp(dz) + penalty * dz
+                gw = gw - lam2 * dz * rest
+        return gw, None, None, None, None, None

@@ -11,7 +11,12 @@ lowest index) and add it if that score is positive.
   ``f(S) - lam c(S) >= (1 - 1/e) f(OPT) - lam c(OPT)``. Harshaw et al., ICML 2019.
 
 The loop is vectorized over batch rows: rows that stop are frozen by a mask, and the
-loop ends early once every row has stopped.
+loop ends early once every row has stopped. The gains come from ``f.greedy_state``:
+coverage functions update only the gains of elements sharing a target with the element
+just added (same selections as re-evaluating ``f.gains(mask)``; scores that tie to within
+the updates' rounding are settled from freshly summed gains, lowest index first), other
+functions re-evaluate. Lazy CSG refreshes stale upper bounds with ``f.gains_at``, which
+coverage functions evaluate locally.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import math
 
 import torch
 
+from relax.base import GreedyState
 from solvers.base import Solver
 from solvers.problem import Problem
 from solvers.registry import register
@@ -32,41 +38,81 @@ MAX_EXACT_N = 25
 
 
 def greedy_select(problem: Problem, w: torch.Tensor, cost_scale: float,
-                  distorted: bool = False, stop: bool = True) -> torch.Tensor:
-    """Batched greedy on ``alpha_i f(e|S) - cost_scale * lam * w_e``; returns 0/1 masks."""
+                  distorted: bool = False, stop: bool = True,
+                  incremental: bool = True) -> torch.Tensor:
+    """Batched greedy on ``alpha_i f(e|S) - cost_scale * lam * w_e``; returns 0/1 masks.
+
+    The gains come from ``f.greedy_state`` (``incremental=True``): coverage functions update
+    them where they change after each pick, other functions re-evaluate ``f.gains``.
+    ``incremental=False`` always re-evaluates (the reference path). ``w`` must already be
+    validated (``problem.check_costs``): the masks built here are not re-checked.
+    """
     f, lam, budget = problem.f, problem.lam, problem.budget
-    mask = torch.zeros_like(w)
+    state = f.greedy_state(w) if incremental else GreedyState(f, w)
     active = torch.ones(w.shape[:-1], dtype=torch.bool, device=w.device)
     penalty = cost_scale * lam * w
     for step in range(budget):
-        alpha = (1 - 1 / budget) ** (budget - step - 1) if distorted else 1.0
-        score = alpha * f.gains(mask) - penalty
-        score = score.masked_fill(mask.bool(), -math.inf)
+        gains = state.gains
+        if distorted:
+            gains = (1 - 1 / budget) ** (budget - step - 1) * gains
+        score = (gains - penalty).masked_fill(state.mask.bool(), -math.inf)
         best, index = score.max(-1)  # first maximal index: ties to the lowest index
+        if not state.exact:
+            alpha = (1 - 1 / budget) ** (budget - step - 1) if distorted else 1.0
+            best, index = _settle_near_ties(state, score, best, index, alpha, penalty)
         take = active & (best > 0)
-        mask = mask.scatter(-1, index.unsqueeze(-1),
-                            torch.where(take, 1.0, mask.gather(-1, index.unsqueeze(-1))
-                                        .squeeze(-1)).unsqueeze(-1).to(mask.dtype))
         if stop:
             active = take
-            if not bool(active.any()):
+            if not bool(take.any()):
                 break
-    return mask
+        state.add(index, take)
+    return state.mask
 
 
-def lazy_cost_scaled_greedy(problem: Problem, w: torch.Tensor) -> torch.Tensor:
+def _settle_near_ties(state: GreedyState, score: torch.Tensor, best: torch.Tensor,
+                      index: torch.Tensor, alpha: float, penalty: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Re-decide each row among the scores within rounding of its best one.
+
+    An inexact (incrementally updated) state can break a tie that a full evaluation makes
+    exact, or put a zero gain a rounding residue above 0. The candidates within
+    ``state.tolerance()`` of the best score (and the best one itself when it is that close
+    to 0) are scored again from ``state.gains_exact_at``, in increasing index order, so
+    the first maximum is again the lowest index.
+    """
+    tol = alpha * state.tolerance()
+    near = score >= (best - tol).unsqueeze(-1)
+    counts = near.sum(-1)
+    width = int(counts.max()) if counts.numel() else 0
+    if width <= 1 and not bool((best.abs() <= tol).any()):
+        return best, index
+    width = max(width, 1)
+    _, cand = score.topk(width, dim=-1)  # the near candidates are the top ones
+    cand, _ = cand.sort(-1)
+    ok = near.gather(-1, cand)
+    exact = alpha * state.gains_exact_at(cand) - penalty.gather(-1, cand)
+    best, pos = exact.masked_fill(~ok, -math.inf).max(-1)
+    return best, cand.gather(-1, pos.unsqueeze(-1)).squeeze(-1)
+
+
+def lazy_cost_scaled_greedy(problem: Problem, w: torch.Tensor, refresh: int = 8
+                            ) -> torch.Tensor:
     """CSG with lazy evaluations (Minoux 1978): stale gains are upper bounds.
 
     By submodularity ``f(e|S)`` only shrinks as ``S`` grows, so last step's score bounds
-    this step's. Each step refreshes the top candidate of every row until it is fresh;
-    a fresh top is the exact argmax (ties still to the lowest index, because a stale
-    element with an equal bound and a lower index is refreshed first).
+    this step's. Each step refreshes the top candidates of every row until the top one is
+    fresh; a fresh top is the exact argmax (ties still to the lowest index, because a stale
+    element with an equal bound and a lower index is refreshed first). A refresh is one
+    ``f.gains_at`` call for the ``refresh`` highest bounds of each row (refreshing any
+    element is always valid, and several per round save rounds when many bounds are
+    stale), which coverage functions evaluate locally (those elements' targets only).
     """
     f, budget = problem.f, problem.budget
     penalty = 2 * problem.lam * w
     mask = torch.zeros_like(w)
-    bound = f.gains(mask) - penalty
+    bound = f.gains(mask, check=False) - penalty
     active = torch.ones(w.shape[:-1], dtype=torch.bool, device=w.device)
+    width = max(1, min(refresh, w.shape[-1]))
     for _ in range(budget):
         fresh = torch.zeros_like(mask, dtype=torch.bool)
         bound = bound.masked_fill(mask.bool(), -math.inf)
@@ -76,11 +122,15 @@ def lazy_cost_scaled_greedy(problem: Problem, w: torch.Tensor) -> torch.Tensor:
             stale = active & (best > 0) & ~fresh.gather(-1, idx).squeeze(-1)
             if not bool(stale.any()):
                 break
-            true = f.gains_at(mask, idx).squeeze(-1) - penalty.gather(-1, idx).squeeze(-1)
-            new = torch.where(stale, true, best)
-            bound = bound.scatter(-1, idx, new.unsqueeze(-1))
-            fresh = fresh.scatter(-1, idx, (fresh.gather(-1, idx).squeeze(-1) | stale)
-                                  .unsqueeze(-1))
+            # The maximum (lowest index among equal bounds: topk may pick another one) and
+            # the next highest bounds; a repeated index just writes the same value twice.
+            cand = idx if width == 1 else torch.cat([idx, bound.topk(width - 1, -1).indices], -1)
+            top = bound.gather(-1, cand)
+            # Selected elements (bound -inf) stay out; rows that are done keep their bounds.
+            update = stale.unsqueeze(-1) & (top > -math.inf)
+            true = f.gains_at(mask, cand, check=False) - penalty.gather(-1, cand)
+            bound = bound.scatter(-1, cand, torch.where(update, true, top))
+            fresh = fresh.scatter(-1, cand, fresh.gather(-1, cand) | update)
         take = active & (best > 0)
         mask = mask.scatter(-1, idx, torch.where(take, 1.0, mask.gather(-1, idx).squeeze(-1))
                             .unsqueeze(-1).to(mask.dtype))
@@ -95,6 +145,8 @@ class CostScaledGreedy(Solver):
     """Cost-Scaled Greedy: the seed's Algorithm 1 on ``f(e|S) - 2 lam w_e``.
 
     Returns 0/1 masks, no gradient. ``lazy=True`` uses lazy evaluations, same output.
+    ``incremental=False`` re-evaluates every gain at every step instead of updating the
+    ones that change (coverage functions; the reference path for benchmarks and tests).
     """
 
     name = "csg"
@@ -103,6 +155,7 @@ class CostScaledGreedy(Solver):
     @dataclasses.dataclass(frozen=True)
     class Options:
         lazy: bool = False
+        incremental: bool = True
 
         def validate(self) -> None:
             """No value constraints."""
@@ -111,7 +164,8 @@ class CostScaledGreedy(Solver):
     def _solve(self, w: torch.Tensor) -> torch.Tensor:
         if self.options.lazy:
             return lazy_cost_scaled_greedy(self.problem, w)
-        return greedy_select(self.problem, w, cost_scale=2.0)
+        return greedy_select(self.problem, w, cost_scale=2.0,
+                             incremental=self.options.incremental)
 
 
 @register

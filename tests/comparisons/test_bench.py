@@ -1,0 +1,159 @@
+"""The benchmark suite at tiny sizes, end to end: through the function and the CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from comparisons import bench
+
+ROOT = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "PYTHONWARNINGS": "ignore"}
+ROW_KEYS = {
+    "B1": {"case", "seconds", "ratio_to_csg"},
+    "B2": {"function", "solver", "rows_timed", "setup_seconds", "forward_ms_per_instance",
+           "backward_ms_per_instance", "total_ms_per_instance", "forward_ratio_to_dcsg",
+           "backward_ratio_to_dcsg", "total_ratio_to_dcsg"},
+    "B3": {"n", "m", "nnz", "case", "seconds", "forward_seconds", "backward_seconds",
+           "ratio_to_csg", "ratio_to_full_csg", "peak_rss_mib", "extra_rss_mib"},
+    "B4": {"n", "m", "nnz", "k", "build_seconds", "greedy_seconds", "apricot_naive_seconds",
+           "apricot_lazy_seconds", "speedup_vs_fastest_apricot", "speedup_including_build",
+           "identical_naive", "identical_lazy", "coverage"},
+}
+
+
+def check_report(report: dict, names: list[str]) -> None:
+    meta = report["meta"]
+    for key in ("command", "tiny", "date", "platform", "cpu_count", "torch_threads", "python",
+                "packages", "git_commit", "dtype", "load_start", "load_end"):
+        assert key in meta, key
+    assert meta["tiny"] is True and meta["dtype"] == "float32"
+    assert list(report["benchmarks"]) == names
+    for name, result in report["benchmarks"].items():
+        assert result["title"].startswith(name + ": ")
+        if "skipped" in result:
+            assert name == "B4" and "apricot" in result["skipped"]
+            continue
+        assert result["rows"], name
+        for row in result["rows"]:
+            assert ROW_KEYS[name] <= set(row), (name, ROW_KEYS[name] - set(row))
+        for target in result["targets"]:
+            assert set(target) == {"target", "value", "met"}
+            assert isinstance(target["met"], bool)
+        assert result["wall_seconds"] > 0
+    if "B1" in names:
+        cases = [r["case"] for r in report["benchmarks"]["B1"]["rows"]]
+        assert cases == ["csg", "dcsg forward", "dcsg forward + backward"]
+        assert all(r["seconds"] > 0 for r in report["benchmarks"]["B1"]["rows"])
+    if "B2" in names:
+        rows = report["benchmarks"]["B2"]["rows"]
+        solvers = {(r["function"], r["solver"]) for r in rows}
+        assert ("probabilistic", "concave") in solvers and ("coverage", "lp") in solvers
+        assert ("coverage", "concave") not in solvers  # weighted coverage has no conic form
+        for r in rows:
+            assert (r["backward_ms_per_instance"] is None) == (r["solver"] == "csg")
+            if r["solver"] == "dcsg":
+                assert r["total_ratio_to_dcsg"] == pytest.approx(1.0)
+    if "B3" in names:
+        b3 = report["benchmarks"]["B3"]
+        assert {r["case"] for r in b3["rows"]} == set(bench.B3_CASES)
+        measured = [r for r in b3["rows"] if r["peak_rss_mib"] is not None]
+        assert measured, "no case had its peak memory measured"
+        assert all(r["peak_rss_mib"] > 0 and r["extra_rss_mib"] >= 0 for r in measured)
+        assert set(b3["scaling_exponent"]) == set(bench.B3_CASES)
+    if "B4" in names and "skipped" not in report["benchmarks"]["B4"]:
+        for r in report["benchmarks"]["B4"]["rows"]:
+            assert r["identical_naive"], "greedy and apricot's naive greedy differ"
+
+
+def check_files(out: Path, names: list[str]) -> dict:
+    data = json.loads((out / "bench.json").read_text())
+    check_report(data, names)
+    text = (out / "bench.md").read_text()
+    assert text.startswith("# Performance\n")
+    for name in names:
+        assert f"## {name}: " in text
+    assert "## Provenance" in text and "Git commit" in text
+    assert "| --- |" in text
+    return data
+
+
+def test_tiny_run_through_the_function(tmp_path: Path) -> None:
+    lines: list[str] = []
+    report = bench.run_benchmarks(tmp_path / "out", tiny=True, echo=lines.append)
+    check_report(report, ["B1", "B2", "B3", "B4"])
+    data = check_files(tmp_path / "out", ["B1", "B2", "B3", "B4"])
+    assert data["benchmarks"]["B1"]["rows"][0]["case"] == "csg"
+    summary = "\n".join(lines)
+    assert "target:" in summary and "bench.json" in summary
+
+
+def test_tiny_run_through_the_cli(tmp_path: Path) -> None:
+    out = tmp_path / "cli"
+    done = subprocess.run([sys.executable, "-m", "comparisons.cli", "bench", "--tiny", "--out",
+                           str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                          env=ENV, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    check_files(out, ["B1", "B2", "B3", "B4"])
+    assert "B1: the seed's setting" in done.stdout
+
+
+def test_only_selects_and_module_entry_point(tmp_path: Path) -> None:
+    report = bench.run_benchmarks(tmp_path / "a", tiny=True, only=["b1"], echo=lambda s: None)
+    assert list(report["benchmarks"]) == ["B1"]
+    check_files(tmp_path / "a", ["B1"])
+    done = subprocess.run([sys.executable, "-m", "comparisons.bench", "--tiny", "--only", "B1",
+                           "--out", str(tmp_path / "b")], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300, env=ENV, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    data = check_files(tmp_path / "b", ["B1"])
+    assert data["meta"]["command"].startswith("python -m comparisons.bench")
+
+
+def test_unknown_benchmark_is_a_usage_error(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="B9"):
+        bench.run_benchmarks(tmp_path, tiny=True, only=["B1", "B9"])
+    assert not (tmp_path / "bench.json").exists()
+    done = subprocess.run([sys.executable, "-m", "comparisons.cli", "bench", "--tiny", "--only",
+                           "B9", "--out", str(tmp_path)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300, env=ENV, check=False)
+    assert done.returncode == 2 and "B9" in done.stderr
+    done = subprocess.run([sys.executable, "-m", "comparisons.bench", "--only", "nope"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300, env=ENV,
+                          check=False)
+    assert done.returncode == 2 and "nope" in done.stderr.lower()
+
+
+def test_b4_without_apricot_is_skipped(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "apricot", None)  # import apricot raises ImportError
+    report = bench.run_benchmarks(tmp_path, tiny=True, only=["B4"], echo=lambda s: None)
+    result = report["benchmarks"]["B4"]
+    assert "skipped" in result and "apricot" in result["skipped"]
+    text = (tmp_path / "bench.md").read_text()
+    assert "Skipped:" in text
+
+
+def test_markdown_renders_every_value_kind() -> None:
+    report = {
+        "meta": {"command": "diffsub bench", "tiny": False, "date": "2026-01-01T00:00:00+00:00",
+                 "dtype": "float32", "load_start": 1.5, "load_end": None, "cpu_count": 2,
+                 "platform": "Linux", "machine": "x86_64", "torch_threads": 1,
+                 "python": "3.11", "packages": {"torch": "2.13"}, "git_commit": None,
+                 "git_dirty": None},
+        "benchmarks": {
+            "B1": {"title": "B1: x", "settings": {"k": 5},
+                   "rows": [{"case": "csg", "seconds": 1e-4, "ratio_to_csg": 1.0}],
+                   "targets": [{"target": "t", "value": 2.5, "met": True}], "notes": ["n"]},
+            "B4": {"title": "B4: y", "skipped": "apricot-select is not importable"},
+        },
+    }
+    text = bench.render_markdown(report)
+    assert "| csg | 100 | - | - | 1 |" in text
+    assert "- Target: t: 2.5, met." in text
+    assert "Skipped: apricot-select is not importable" in text
+    assert "Git commit: unknown" in text
