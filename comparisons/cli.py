@@ -21,7 +21,7 @@ from typing import Any
 
 import click
 
-from comparisons.config import CELL_KEYS, RUN_KEYS, ConfigError, load_config, preset_names
+from comparisons.config import CELL_KEYS, ConfigError, load_config, preset_names
 
 __all__ = ["main"]
 
@@ -290,5 +290,3 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
-
-_ = RUN_KEYS  # documented flag set: --executor, --workers, --ray-address, --name

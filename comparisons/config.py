@@ -21,7 +21,7 @@ from typing import Any
 
 from comparisons.models import MODELS
 from comparisons.scenarios import KINDS
-from solvers import available, get, options_of
+from solvers import available, get
 from solvers.options import parse_options
 
 __all__ = ["CELL_KEYS", "RUN_KEYS", "Cell", "ConfigError", "SweepConfig", "load_config",
@@ -214,11 +214,7 @@ def _check_values(grid: dict[str, list[Any]]) -> None:
         for v in grid[key]:
             if v < 1:
                 raise ConfigError(f"{key}: must be >= 1, got {v}")
-    for key in ("k", "seed", "instance_seed"):
-        for v in grid[key]:
-            if v < 0:
-                raise ConfigError(f"{key}: must be >= 0, got {v}")
-    for key in ("lam", "mse_weight"):
+    for key in ("k", "seed", "instance_seed", "lam", "mse_weight"):
         for v in grid[key]:
             if v < 0:
                 raise ConfigError(f"{key}: must be >= 0, got {v}")
@@ -229,7 +225,3 @@ def _check_values(grid: dict[str, list[Any]]) -> None:
         if not 0 <= v < 1:
             raise ConfigError(f"noise: must be in [0, 1), got {v}")
 
-
-def options_table(name: str) -> list[tuple[str, str, Any]]:
-    """Re-exported for the CLI listing."""
-    return options_of(name)

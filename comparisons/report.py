@@ -120,6 +120,14 @@ def _plt() -> Any:
     return plt
 
 
+def _save(plt: Any, fig: Any, out: Path, name: str) -> None:
+    """Write ``fig`` to ``out/figures/name`` and release it."""
+    fig.tight_layout()
+    (out / "figures").mkdir(exist_ok=True)
+    fig.savefig(out / "figures" / name, dpi=120)
+    plt.close(fig)
+
+
 def _e3(ok: list[dict[str, Any]], out: Path, footer: str) -> Path:
     plt = _plt()
     models = sorted({r["model"] for r in ok})
@@ -156,10 +164,7 @@ def _e3(ok: list[dict[str, Any]], out: Path, footer: str) -> Path:
                         f"regret. Test samples whose CSG value on true costs is <= 0 are "
                         f"excluded from the normalized regret (per cell: "
                         f"{', '.join(map(str, excluded))} of {rows_m[0]['n_samples']}).\n")
-    fig.tight_layout()
-    (out / "figures").mkdir(exist_ok=True)
-    fig.savefig(out / "figures" / "e3_regret.png", dpi=120)
-    plt.close(fig)
+    _save(plt, fig, out, "e3_regret.png")
     page = out / "e3_regret.md"
     page.write_text("# E3: decision regret vs training-set size\n\n"
                     "Normalized regret |g(S_csg(w), w) - g(S_csg(w_hat), w)| / g(S_csg(w), w) "
@@ -181,10 +186,7 @@ def _runtime(ok: list[dict[str, Any]], out: Path, footer: str) -> Path:
     ax.set_yscale("log")
     ax.legend()
     ax.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
-    (out / "figures").mkdir(exist_ok=True)
-    fig.savefig(out / "figures" / "runtime.png", dpi=120)
-    plt.close(fig)
+    _save(plt, fig, out, "runtime.png")
     page = out / "runtime.md"
     page.write_text("# Runtime per solver\n\nMeans over the run's cells. Forward is the "
                     "solver's forward pass per training batch; backward is the whole "
@@ -212,10 +214,7 @@ def _e1(records: list[dict[str, Any]], out: Path, footer: str) -> Path:
     ax.set_xlabel("objective ratio to CSG")
     ax.set_ylabel("instances")
     ax.legend()
-    fig.tight_layout()
-    (out / "figures").mkdir(exist_ok=True)
-    fig.savefig(out / "figures" / "e1_ratios.png", dpi=120)
-    plt.close(fig)
+    _save(plt, fig, out, "e1_ratios.png")
 
     def stats(a: np.ndarray) -> list[str]:
         return [f"{a.mean():.4f}", f"{np.median(a):.4f}", f"{a.std():.4f}", f"{a.min():.4f}",
@@ -270,10 +269,7 @@ def _e2(records: list[dict[str, Any]], out: Path, footer: str) -> Path:
         ax.set_xlim(0, 8)
         ax.legend(fontsize=7)
     axes[0].set_ylabel("cost")
-    fig.tight_layout()
-    (out / "figures").mkdir(exist_ok=True)
-    fig.savefig(out / "figures" / "e2_boundaries.png", dpi=120)
-    plt.close(fig)
+    _save(plt, fig, out, "e2_boundaries.png")
     rows = [[name, f"{by[name]['boundary_exact']:.3f}", f"{by[name]['boundary_csg']:.3f}",
              f"{by[name]['regret_exact']:.4f}", f"{by[name]['regret_csg']:.4f}"]
             for name in ("optimal", "mse", "dol")]

@@ -149,6 +149,13 @@ def manifest(config: SweepConfig) -> dict[str, Any]:
     }
 
 
+def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    """Write JSON through a temporary file and a rename: a kill never leaves half a file."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True))
+    os.replace(tmp, path)
+
+
 def _check_manifest(run_dir: Path, config: SweepConfig) -> None:
     path = run_dir / "manifest.json"
     if path.exists():
@@ -163,9 +170,7 @@ def _check_manifest(run_dir: Path, config: SweepConfig) -> None:
                               "--run-dir")
         return
     run_dir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(manifest(config), indent=2, sort_keys=True))
-    os.replace(tmp, path)  # atomic: a kill never leaves half a manifest
+    _write_json_atomic(path, manifest(config))
 
 
 def write_experiment_manifest(run_dir: str | Path, experiment: str,
@@ -182,9 +187,7 @@ def write_experiment_manifest(run_dir: str | Path, experiment: str,
         info["config"] = None
     info.setdefault("experiments", {})[experiment] = params
     info["git_commit"] = _git_commit()
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(info, indent=2, sort_keys=True))
-    os.replace(tmp, path)
+    _write_json_atomic(path, info)
 
 
 # --------------------------------------------------------------------- sweep
