@@ -119,6 +119,15 @@ class SetFunction(ABC):
         x = self._point(x, check).detach()
         return self._gains_vjp(x)
 
+    def block_rows(self, like: torch.Tensor) -> int | None:
+        """How many batch rows a solver should evaluate at once on ``like``'s device.
+
+        A hint for solvers that make many evaluations of one batch (D-CSG): on CPU a
+        block whose per-entry temporaries fit the core's cache runs several times faster
+        per row than one big batch. ``None``: no preference (the whole batch).
+        """
+        return None
+
     def greedy_state(self, like: torch.Tensor) -> GreedyState:
         """Marginal gains of growing 0/1 sets, starting empty, for the greedy solvers.
 

@@ -31,6 +31,7 @@ El-Arini et al., KDD 2009 (probabilistic coverage).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -39,7 +40,9 @@ import torch
 
 from relax.base import GreedyState, SetFunction
 from relax.incidence import read_entries, read_weights
+from relax.products import GroupLayout, leave_one_out, leave_one_out_tangent
 from relax.segments import Segments, expand_ranges, gather_rows
+from relax.workspace import scratch
 
 __all__ = ["CoverageGreedyState", "ProbabilisticCoverage", "WeightedCoverage"]
 
@@ -65,6 +68,18 @@ def _leave_one_out(factors: torch.Tensor) -> torch.Tensor:
     return before * after
 
 
+@dataclass(frozen=True)
+class _ProductTables:
+    """The padded buckets of width >= 2 of one layout, concatenated (see
+    :meth:`_TargetProducts._gains_vjp`): entry ``e`` reads element ``elements[e]``."""
+
+    elements: torch.Tensor  # (E,) long, padding points at the zero slot n
+    neg_coeffs: torch.Tensor | None  # (E, 1): -c_iu; None when every c is 1
+    scale: torch.Tensor  # (E, 1): a_u c_iu, 0 on padding
+    layout: GroupLayout  # the buckets' (targets, width), widths increasing
+    constant: torch.Tensor | None  # (n + 1, 1): sum of a_u c_ju over one-element targets
+
+
 class _TargetProducts(SetFunction):
     """Shared machinery: ``F = sum_u a_u (1 - prod_i (1 - c_iu x_i))`` over sparse entries.
 
@@ -78,6 +93,9 @@ class _TargetProducts(SetFunction):
     bookkeeping (a per-instance attribute may override it).
     """
 
+    has_closed_form_vjp = True
+    # Padded entries per block of rows in block_rows (measured on CPU: see bench B2).
+    block_entries = 1 << 20
     # Coefficients are all 1 (weighted coverage): the factors skip a multiplication.
     _unit_coeffs = False
     incremental_threshold = 1 << 14
@@ -234,6 +252,110 @@ class _TargetProducts(SetFunction):
                 np.bincount(e, weights=self._weights.numpy()[t] * c, minlength=self._n))
         return self._cast("singles", self._lazy["singles"], like)
 
+    def _product_tables(self, xt: torch.Tensor) -> _ProductTables:
+        """The buckets of width >= 2 concatenated, for :meth:`_gains_vjp` (cached per
+        bucket layout, device and dtype)."""
+        tag, buckets = self._segments.buckets_for(xt.shape[1])
+        key = ("products" + tag, xt.device, xt.dtype)
+        tables = self._cast_cache.get(key)
+        if tables is not None:
+            return tables
+        weights = self._weights
+        elements, coeffs, scale, blocks = [], [], [], []
+        constant = torch.zeros(self._n + 1, dtype=torch.float64)
+        for bucket in buckets:
+            # a_u c_ju per entry (0 on padding), from float64
+            entry_scale = bucket.coeffs * weights[bucket.targets].unsqueeze(-1)
+            rows, width = bucket.elements.shape
+            if width == 1:  # one element per target: the leave-one-out product is 1
+                constant.index_add_(0, bucket.elements.reshape(-1), entry_scale.reshape(-1))
+                continue
+            elements.append(bucket.elements.reshape(-1))
+            coeffs.append(bucket.coeffs.reshape(-1))
+            scale.append(entry_scale.reshape(-1))
+            blocks.append((rows, width))
+        def cast(parts: list[torch.Tensor], dtype: torch.dtype) -> torch.Tensor:
+            joined = torch.cat(parts) if parts else torch.zeros(0, dtype=dtype)
+            return joined.to(device=xt.device, dtype=dtype)
+        tables = _ProductTables(
+            elements=cast(elements, torch.int64),
+            neg_coeffs=None if self._unit_coeffs else -cast(coeffs, xt.dtype).unsqueeze(-1),
+            scale=cast(scale, xt.dtype).unsqueeze(-1),
+            layout=GroupLayout.of(blocks),
+            constant=constant.to(device=xt.device, dtype=xt.dtype).unsqueeze(-1)
+            if bool(constant.any()) else None)
+        self._cast_cache[key] = tables
+        return tables
+
+    def _entry_factors(self, xt: torch.Tensor, tables: _ProductTables) -> torch.Tensor:
+        """``1 - c_iu x_i`` for every entry of the concatenated tables: ``(E, B)``, in the
+        scratch buffer ``coverage.factors``."""
+        gathered = _gather_into(xt, tables.elements, "coverage.factors")
+        if tables.neg_coeffs is not None:
+            gathered.mul_(tables.neg_coeffs)
+        else:
+            gathered.neg_()
+        return gathered.add_(1)
+
+    def _gains_vjp(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
+        """Closed-form gains and their derivative, shared by both coverage functions.
+
+        With ``F_iu = 1 - c_iu x_i`` (``c = 1`` for weighted coverage),
+        ``H_j = sum_u a_u c_ju prod_{i != j} F_iu`` and ``gains = (1 - x) H`` (for weighted
+        coverage ``(1 - x_j) prod_{i != j} F_iu = P_u``, the formula of the module
+        docstring). With ``y = v (1 - x)``,
+
+            vjp(v)_l = -v_l H_l - sum_u a_u c_lu D_lu,
+            D_lu = sum_{j != l} y_j c_ju prod_{i not in {j, l}} F_iu,
+
+        ``D`` the derivative of the leave-one-out products along ``dF_j = y_j c_ju``
+        (:func:`relax.products.leave_one_out_tangent`). Both trees are division-free, so
+        exact zeros (``x_i = 1``, ``p = 1``) need no special case, and no host
+        synchronization is made. Targets touched by one element contribute the constant
+        ``a_u c_ju`` to ``H`` and nothing to the derivative. The vjp keeps only ``x`` and
+        ``H``: it recomputes the factors (two passes) rather than holding them per step.
+        """
+        xt = self._transposed(x)
+        rows = xt.shape[1]
+        tables = self._product_tables(xt)
+        hidden = xt.new_zeros(xt.shape)  # H, with the padding slot as the last row
+        if tables.elements.numel():
+            factors = self._entry_factors(xt, tables)
+            loo = leave_one_out(factors, tables.layout,
+                                out=scratch("coverage.loo", tuple(factors.shape), factors))
+            hidden.index_add_(0, tables.elements, loo.mul_(tables.scale))
+            del factors, loo
+        if tables.constant is not None:
+            hidden.add_(tables.constant)
+        rest = torch.rsub(xt[:-1], 1)
+        hidden = hidden[:-1]
+        gains = self._untransposed(rest * hidden, x.shape)
+
+        def vjp(v: torch.Tensor) -> torch.Tensor:
+            vt = v.to(x.dtype).reshape(rows, self._n).T
+            grad = -vt * hidden
+            if tables.elements.numel():
+                y = torch.cat([vt * rest, vt.new_zeros((1, rows))], 0)
+                factors = self._entry_factors(xt, tables)
+                tangent = _gather_into(y, tables.elements, "coverage.tangent")
+                if tables.neg_coeffs is not None:
+                    tangent.mul_(tables.neg_coeffs).neg_()
+                d = leave_one_out_tangent(factors, tangent, tables.layout,
+                                          out=scratch("coverage.d", tuple(factors.shape), factors))
+                spread = scratch("coverage.spread", tuple(xt.shape), xt).zero_()
+                spread.index_add_(0, tables.elements, d.mul_(tables.scale))
+                grad.sub_(spread[:-1])
+            return self._untransposed(grad, x.shape)
+
+        return gains, vjp
+
+    def block_rows(self, like: torch.Tensor) -> int | None:
+        """On CPU, enough rows for about ``block_entries`` padded entries per block (the
+        per-entry temporaries of :meth:`_gains_vjp` then stay in a core's L2 cache)."""
+        if like.device.type != "cpu":
+            return None
+        return max(1, self.block_entries // max(1, self._segments.padded_size()))
+
     def greedy_state(self, like: torch.Tensor) -> GreedyState:
         """Incremental marginal gains for large batches (see :class:`CoverageGreedyState`)."""
         rows = math.prod(like.shape[:-1])
@@ -242,37 +364,14 @@ class _TargetProducts(SetFunction):
         return GreedyState(self, like)
 
 
-def _exclusive_sum(t: torch.Tensor) -> torch.Tensor:
-    """``sum_{l' != l} t[:, l', :]`` along dim 1 (a power of two), with no subtraction.
-
-    Pairwise: at each level every block gets the sum of its sibling block added, so each
-    entry ends with the sum of all the others, ``log2(L)`` passes instead of prefix and
-    suffix scans (and never a total minus the own term, which could cancel).
-    """
-    rows, width, batch = t.shape
-    if width == 1:
-        return torch.zeros_like(t)
-    if width == 4:  # the common small case, written out
-        t0, t1, t2, t3 = t.unbind(1)
-        first, second = t0 + t1, t2 + t3
-        return torch.stack([t1 + second, t0 + second, t3 + first, t2 + first], 1)
-    swap = torch.tensor([1, 0], device=t.device)
-    pairs = t.reshape(rows, width // 2, 2, batch)
-    out = pairs.index_select(2, swap).reshape(rows, width, batch)  # level 1: the sibling
-    sums = pairs.sum(2)
-    block = 2
-    while block < width:
-        pairs = sums.reshape(rows, width // (2 * block), 2, batch)
-        out.view(rows, width // (2 * block), 2, block, batch).add_(
-            pairs.index_select(2, swap).unsqueeze(3))
-        sums = pairs.sum(2)
-        block *= 2
+def _gather_into(t: torch.Tensor, index: torch.Tensor, name: str) -> torch.Tensor:
+    """``t[index]`` for a ``(rows, B)`` block, written into the scratch buffer ``name``."""
+    out = scratch(name, (index.shape[0], t.shape[1]), t)
+    if t.shape[1] == 1:  # one column: the flat gather is several times faster on CPU
+        torch.index_select(t[:, 0], 0, index, out=out[:, 0])
+    else:
+        torch.index_select(t, 0, index, out=out)
     return out
-
-
-def _has_zero(factors: torch.Tensor) -> bool:
-    """Whether any factor ``1 - c x`` is <= 0 (one pass and one sync; usually False)."""
-    return factors.numel() > 0 and bool(factors.amin() <= 0)
 
 
 def _segment(data: torch.Tensor, reduce: str, lengths: torch.Tensor) -> torch.Tensor:
@@ -433,7 +532,6 @@ class WeightedCoverage(_TargetProducts):
     """
 
     has_lp_relaxation = True
-    has_closed_form_vjp = True
     _unit_coeffs = True
 
     def __init__(self, incidence: object, weights: object = None,
@@ -451,51 +549,6 @@ class WeightedCoverage(_TargetProducts):
 
     def _incidence(self) -> Any:
         return self._segments.incidence(coeffs=False)
-
-    def _gains_vjp(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
-        """Closed-form derivative: with ``V = A^T v`` and ``dP_u = a_u V_u``,
-
-            d gains / dx_i (v) = -sum_{u in T_i} dP_u prod_{l != i, l covers u} (1 - x_l)
-                               = -(A (dP * P))_i / (1 - x_i)      for x_i < 1,
-
-        two sparse products and no per-entry work. At ``x_i = 1`` the leave-one-out product
-        is the product of the other factors, non-zero only where ``i`` is the target's one
-        zero factor: ``-(A (dP * Pnz * [zeros_u = 1]))_i``. Dividing by ``1 - x_i`` loses no
-        accuracy: every ``P_u`` with ``u in T_i`` carries the factor ``1 - x_i``.
-        """
-        xt = self._transposed(x)
-        weights = self._covered_weights(x).unsqueeze(-1)
-        buckets = self._buckets(xt)
-        factors = [(key, bucket, self._bucket_factors(xt, key, bucket))
-                   for key, bucket in buckets]
-        miss = self._per_target(xt, [(k, b, t.prod(1)) for k, b, t in factors], 1.0)
-        incidence = self._incidence()
-        gains = self._untransposed(incidence.apply(weights * miss), x.shape)
-        alone = None
-        if any(_has_zero(t) for _, _, t in factors):
-            zero = [(k, b, t == 0) for k, b, t in factors]
-            count = self._per_target(xt, [(k, b, z.sum(1)) for k, b, z in zero], 0)
-            nonzero = self._per_target(
-                xt, [(k, b, torch.where(z, torch.ones_like(t), t).prod(1))
-                     for (k, b, z), (_, _, t) in zip(zero, factors, strict=True)], 1.0)
-            alone = nonzero * (count == 1)
-            del zero
-        del factors
-        rest = torch.rsub(xt[:-1], 1)  # (n, B)
-        rows = xt.shape[1]
-
-        def vjp(v: torch.Tensor) -> torch.Tensor:
-            vt = v.to(x.dtype).reshape(rows, self._n).T
-            dmiss = weights * incidence.transposed.apply(vt)  # dP_u
-            spread = incidence.apply(dmiss * miss)
-            if alone is None:
-                return self._untransposed(-spread / rest, x.shape)
-            at_one = rest == 0
-            grad = torch.where(at_one, -incidence.apply(dmiss * alone),
-                               -spread / torch.where(at_one, torch.ones_like(rest), rest))
-            return self._untransposed(grad, x.shape)
-
-        return gains, vjp
 
     def lp_relaxation(self, x: Any) -> tuple[Any, list[Any]]:
         """``sum_u a_u min(1, sum_i A_iu x_i)``: concave, exact at 0/1 points."""
@@ -522,7 +575,6 @@ class ProbabilisticCoverage(_TargetProducts):
 
     has_lp_relaxation = True
     has_concave_relaxation = True
-    has_closed_form_vjp = True
 
     def __init__(self, probs: object, weights: object = None) -> None:
         e, t, v, n, m = read_entries(probs, "probs", index_lists=False)
@@ -550,81 +602,6 @@ class ProbabilisticCoverage(_TargetProducts):
             scale = (bucket.coeffs * weights).to(device=xt.device, dtype=xt.dtype)
             self._cast_cache[cache_key] = scale
         return scale
-
-    def _constant_part(self, xt: torch.Tensor, key: str, bucket: Any) -> torch.Tensor:
-        """``sum_u a_u p_ju`` over a width-1 bucket, per element: ``(n + 1, 1)`` (cached)."""
-        cache_key = ("constant" + key, xt.device, xt.dtype)
-        part = self._cast_cache.get(cache_key)
-        if part is None:
-            scale = self._bucket_scale(xt, key, bucket)
-            table = self._cast("e" + key, bucket.elements, xt, floating=False).reshape(-1)
-            part = xt.new_zeros((self._n + 1, 1)).index_add_(0, table, scale.reshape(-1, 1))
-            self._cast_cache[cache_key] = part
-        return part
-
-    def _gains_vjp(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
-        """Closed-form derivative. With ``F_iu = 1 - p_iu x_i``, ``H_j = sum_u a_u p_ju
-        prod_{i != j} F_iu`` (so ``gains = (1 - x) H``) and ``y = v (1 - x)``,
-
-            vjp(v)_l = -v_l H_l - sum_u a_u p_lu D_lu,
-            D_lu = sum_{j != l} y_j p_ju prod_{i not in {j, l}} F_iu
-                 = prod_{i != l} F_iu * sum_{j != l} y_j p_ju / F_ju,
-
-        the last sum as exclusive prefix plus exclusive suffix sums (never a total minus
-        the own term, which would cancel catastrophically when ``F_lu`` is tiny). Exact
-        zeros ``F = 0`` (``p = 1`` at ``x = 1``) are counted instead of divided by: the
-        leave-one-out products are those of the non-zero factors where at most the own
-        factor is zero, and ``D`` keeps only the zero factor's term where exactly one other
-        factor is zero. Divisions are by non-zero factors only (at least the dtype's
-        spacing below 1), each multiplied back by a product that contains it, so they
-        cost no accuracy; the recorded ``gains`` stays division-free for autograd.
-        """
-        xt = self._transposed(x)
-        rows = xt.shape[1]
-        hidden = xt.new_zeros(xt.shape)  # H, with the padding slot as the last row
-        saved = []
-        for key, bucket in self._buckets(xt):
-            if bucket.elements.shape[1] == 1:
-                # A target with one element: its leave-one-out product is empty (1), so it
-                # adds the constant a_u p_ju to H and nothing to the derivative.
-                hidden = hidden + self._constant_part(xt, key, bucket)
-                continue
-            factors = self._bucket_factors(xt, key, bucket)
-            zero = others = None
-            nonzero = factors
-            if _has_zero(factors):  # exact zeros (p = 1 at x = 1), rarely
-                zero = factors == 0
-                nonzero = torch.where(zero, torch.ones_like(factors), factors)
-                others = zero.sum(1, keepdim=True) - zero.to(torch.int64)  # zeros but own
-            loo = nonzero.prod(1, keepdim=True) / nonzero  # prod_{i != l} of the non-zeros
-            scale = self._bucket_scale(xt, key, bucket).unsqueeze(-1)
-            term = loo * scale  # a_u p_lu prod_{i != l}, where no other factor is zero
-            if others is not None:
-                term = torch.where(others == 0, term, torch.zeros_like(term))
-            table = self._cast("e" + key, bucket.elements, x, floating=False).reshape(-1)
-            hidden = hidden.index_add(0, table, term.reshape(table.numel(), rows))
-            coeffs = self._cast("c" + key, bucket.coeffs, x).unsqueeze(-1)
-            saved.append((nonzero, loo * scale, zero, others, coeffs, table))
-        rest = torch.rsub(xt[:-1], 1)
-        hidden = hidden[:-1]
-        gains = self._untransposed(rest * hidden, x.shape)
-
-        def vjp(v: torch.Tensor) -> torch.Tensor:
-            vt = v.to(x.dtype).reshape(rows, self._n).T
-            y = torch.cat([vt * rest, vt.new_zeros((1, rows))], 0)
-            out = xt.new_zeros(xt.shape)
-            for nonzero, loo_scale, zero, others, coeffs, table in saved:
-                g = coeffs * gather_rows(y, table).reshape(nonzero.shape)  # y_j p_ju
-                d = loo_scale * _exclusive_sum(g / nonzero)
-                if zero is not None:
-                    lone = loo_scale * _exclusive_sum(g * zero)  # the one other zero's term
-                    d = torch.where(others == 0, d, torch.where(others == 1, lone,
-                                                                  torch.zeros_like(d)))
-                out = out.index_add(0, table, d.reshape(table.numel(), rows))
-            grad = -vt * hidden - out[:-1]
-            return self._untransposed(grad, x.shape)
-
-        return gains, vjp
 
     def lp_relaxation(self, x: Any) -> tuple[Any, list[Any]]:
         """``sum_u a_u min(1, sum_i p_iu x_i)``: the piecewise-linear upper bound of F."""

@@ -32,6 +32,7 @@ from typing import Any
 
 import torch
 
+from relax.denormals import flush_denormals
 from solvers.base import Solver
 from solvers.problem import Problem
 from solvers.registry import register
@@ -87,7 +88,7 @@ class DifferentiableCSG(Solver):
             # to re-draw them, so the graph is recorded instead.
             return unroll(self.problem, w, self.options.tau, self.options.hard, noise)
         if not (w.requires_grad and torch.is_grad_enabled()):
-            with torch.no_grad():
+            with torch.no_grad(), flush_denormals():
                 return _forward(self.problem, w, self.options.tau, self.options.hard, noise)[0]
         return _UnrolledDCSG.apply(w, self.problem, self.options.tau, self.options.hard, noise,
                                    [])
@@ -129,7 +130,33 @@ def unroll(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
 
 def _forward(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
              noise: list[torch.Tensor] | None) -> tuple[torch.Tensor, list[Any]]:
-    """D-CSG without a graph; returns ``s_k`` and, per step, what the backward needs."""
+    """D-CSG without a graph; returns ``s_k`` and, per block of rows, what the backward
+    needs: ``[(rows, tape)]``, ``rows`` a slice of the flattened batch (``None``: all).
+
+    Rows are independent, so the batch runs in blocks of ``f.block_rows`` rows when the
+    function asks for it (cache-sized temporaries on CPU); the noise was drawn for the
+    whole batch beforehand, so the result does not depend on the blocking.
+    """
+    n = w.shape[-1]
+    flat = w.reshape(-1, n)
+    rows = flat.shape[0]
+    block = problem.f.block_rows(w) or rows
+    if rows <= block:
+        s, tape = _forward_block(problem, w, tau, hard, noise)
+        return s, [(None, tape)]
+    parts, tapes = [], []
+    for start in range(0, rows, block):
+        part = slice(start, start + block)
+        part_noise = None if noise is None else [z.reshape(-1, n + 1)[part] for z in noise]
+        s, tape = _forward_block(problem, flat[part], tau, hard, part_noise)
+        parts.append(s)
+        tapes.append((part, tape))
+    return torch.cat(parts).reshape(w.shape), tapes
+
+
+def _forward_block(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
+                   noise: list[torch.Tensor] | None) -> tuple[torch.Tensor, list[Any]]:
+    """D-CSG on one block of rows without a graph: ``s_k`` and the per-step tape."""
     f = problem.f
     penalty = 2 * problem.lam * w
     s = torch.zeros_like(w)
@@ -142,6 +169,23 @@ def _forward(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
         tape.append((s, p, q, vjp))
         s = s_next
     return s, tape
+
+
+def _backward_block(problem: Problem, w: torch.Tensor, grad: torch.Tensor,
+                    tape: list[Any], tau: float) -> torch.Tensor:
+    """The gradient with respect to ``w`` of one block, through its ``k`` steps."""
+    lam2 = 2 * problem.lam
+    penalty = lam2 * w
+    gs = grad.to(w.dtype)
+    gw = torch.zeros_like(w)
+    for s, p, q, vjp in reversed(tape):
+        rest = torch.rsub(s, 1)
+        pn = p[..., :-1]
+        dq = gs * rest
+        dz = pn * (dq - (pn * dq).sum(-1, keepdim=True)) / tau
+        gs = gs * torch.rsub(q[..., :-1], 1) + vjp(dz) + penalty * dz
+        gw = gw - lam2 * dz * rest
+    return gw
 
 
 class _UnrolledDCSG(torch.autograd.Function):
@@ -163,7 +207,8 @@ class _UnrolledDCSG(torch.autograd.Function):
     @staticmethod
     def forward(w: torch.Tensor, problem: Problem, tau: float, hard: bool,
                 noise: list[torch.Tensor] | None, box: list[Any]) -> torch.Tensor:
-        s, tape = _forward(problem, w, tau, hard, noise)
+        with flush_denormals():
+            s, tape = _forward(problem, w, tau, hard, noise)
         box.append(tape)  # handed to setup_context (forward has no ctx)
         return s
 
@@ -183,17 +228,14 @@ class _UnrolledDCSG(torch.autograd.Function):
                 x = unroll(problem, w, tau, hard, noise)
                 (gw,) = torch.autograd.grad(x, w, grad, create_graph=True)
             return gw, None, None, None, None, None
-        with torch.no_grad():
-            tape = ctx.tape
-            lam2 = 2 * problem.lam
-            penalty = lam2 * w
-            gs = grad.to(w.dtype)
-            gw = torch.zeros_like(w)
-            for s, p, q, vjp in reversed(tape):
-                rest = torch.rsub(s, 1)
-                pn = p[..., :-1]
-                dq = gs * rest
-                dz = pn * (dq - (pn * dq).sum(-1, keepdim=True)) / tau
-                gs = gs * torch.rsub(q[..., :-1], 1) + vjp(dz) + penalty * dz
-                gw = gw - lam2 * dz * rest
+        with torch.no_grad(), flush_denormals():
+            tapes = ctx.tape
+            if tapes[0][0] is None:
+                gw = _backward_block(problem, w, grad, tapes[0][1], tau)
+            else:
+                n = w.shape[-1]
+                flat_w, flat_grad = w.reshape(-1, n), grad.reshape(-1, n)
+                gw = torch.cat([_backward_block(problem, flat_w[part], flat_grad[part], tape,
+                                                tau) for part, tape in tapes]
+                               ).reshape(w.shape)
         return gw, None, None, None, None, None

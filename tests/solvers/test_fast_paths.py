@@ -270,6 +270,34 @@ def test_fused_dcsg_double_backward_and_no_grad_paths():
     assert "UnrolledDCSG" not in type(x.grad_fn).__name__
 
 
+@pytest.mark.parametrize("kind", ["coverage", "probabilistic"])
+def test_dcsg_in_blocks_of_rows_equals_one_block(kind, monkeypatch):
+    rng = np.random.default_rng(32)
+    problem, _ = _dcsg_problem(rng, kind)
+    f = problem.f
+    single = f.gains(torch.zeros(f.n, dtype=F64))
+    W = torch.from_numpy(rng.uniform(0.1, 0.9, (2, 5, f.n))) * single  # 10 rows, 2-D batch
+    probe = torch.from_numpy(rng.standard_normal(W.shape))
+
+    def run() -> tuple[torch.Tensor, torch.Tensor]:
+        solver = make("dcsg", problem, tau=0.3, noise=True, seed=5)
+        w = W.clone().requires_grad_()
+        x = solver(w)
+        (g,) = torch.autograd.grad((x * probe).sum(), w)
+        return x, g
+
+    whole = run()
+    assert f.block_rows(W) >= 10
+    # Blocks of 3 rows (the last one short): same noise, same values and gradients.
+    monkeypatch.setattr(type(f), "block_entries", 3 * f._segments.padded_size())
+    assert f.block_rows(W) == 3
+    blocked = run()
+    for a, b in zip(whole, blocked, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-13)
+    assert f.block_rows(torch.empty(0, device="meta")) is None  # no blocking off the CPU
+    assert relax.FacilityLocation(np.ones((2, 2))).block_rows(W) is None
+
+
 # ----------------------------------------------------------------- unchecked points
 def test_check_false_skips_value_checks_only():
     f = relax.WeightedCoverage([[0, 1], [1, 2], [2]])
@@ -344,12 +372,3 @@ def test_merged_and_fine_buckets_agree():
         torch.testing.assert_close(g_many[:1], g_one, rtol=1e-12, atol=1e-12)
         v = torch.ones_like(x)
         torch.testing.assert_close(vjp_many(v)[:1], vjp_one(v[:1]), rtol=1e-10, atol=1e-10)
-
-
-@pytest.mark.parametrize("width", [1, 2, 4, 8, 16, 32])
-def test_exclusive_sum_is_the_sum_of_the_others(width):
-    from relax.coverage import _exclusive_sum
-
-    t = torch.from_numpy(np.random.default_rng(width).standard_normal((5, width, 3)))
-    want = t.sum(1, keepdim=True) - t
-    torch.testing.assert_close(_exclusive_sum(t), want, rtol=1e-12, atol=1e-12)

@@ -1,0 +1,47 @@
+"""Scratch buffers reused across calls of the hot kernels, per thread.
+
+Why: on CPU a fresh tensor of more than a few hundred KiB is mapped from the operating
+system, and every 4 KiB page of it faults on first touch. In the closed-form coverage
+derivatives those faults cost about as much as the arithmetic (measured: 534 faults and
+half the time of one derivative at batch 64, n = 100, m = 1000). Temporaries that never
+leave a call are therefore taken from buffers kept per thread and grown as needed.
+
+Only CPU tensors use them: CUDA's caching allocator already reuses its blocks, and a
+second cache there would only hold memory. Nothing returned to a caller may be a scratch
+buffer; each name is used for one temporary at a time.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import torch
+
+__all__ = ["clear", "scratch"]
+
+_local = threading.local()
+
+
+def scratch(name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+    """An uninitialized ``shape`` tensor with ``like``'s dtype and device.
+
+    On CPU a view of the buffer ``name`` of this thread (grown when too small), so its
+    contents are overwritten by the next call that asks for ``name``; elsewhere a new
+    tensor.
+    """
+    if like.device.type != "cpu":
+        return torch.empty(shape, dtype=like.dtype, device=like.device)
+    buffers: dict[tuple[str, torch.dtype], torch.Tensor] = _local.__dict__.setdefault(
+        "buffers", {})
+    size = math.prod(shape)
+    key = (name, like.dtype)
+    buffer = buffers.get(key)
+    if buffer is None or buffer.numel() < size:
+        buffer = buffers[key] = torch.empty(size, dtype=like.dtype)
+    return buffer[:size].view(shape)
+
+
+def clear() -> None:
+    """Release this thread's scratch buffers."""
+    _local.__dict__.pop("buffers", None)

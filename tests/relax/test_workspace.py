@@ -1,0 +1,56 @@
+"""Scratch buffers and the subnormal-flushing mode (relax.workspace, relax.denormals)."""
+
+from __future__ import annotations
+
+import threading
+
+import torch
+
+from relax import workspace
+from relax.denormals import flush_denormals, flushing
+
+
+def test_scratch_reuses_and_grows_one_buffer_per_name() -> None:
+    like = torch.zeros(1, dtype=torch.float64)
+    a = workspace.scratch("test.a", (4, 3), like)
+    assert a.shape == (4, 3) and a.dtype == torch.float64 and a.is_contiguous()
+    b = workspace.scratch("test.a", (2, 3), like)
+    assert b.data_ptr() == a.data_ptr()  # the same memory, a smaller view
+    c = workspace.scratch("test.a", (10, 3), like)
+    assert c.shape == (10, 3)  # grown
+    other = workspace.scratch("test.b", (2, 3), like)
+    assert other.data_ptr() != c.data_ptr()
+    assert workspace.scratch("test.a", (2,), torch.zeros(1)).dtype == torch.float32
+    # Off the CPU a fresh tensor (CUDA's caching allocator already reuses memory).
+    meta = workspace.scratch("test.a", (3,), torch.empty(0, device="meta"))
+    assert meta.device.type == "meta"
+
+
+def test_scratch_buffers_are_per_thread() -> None:
+    like = torch.zeros(1)
+    mine = workspace.scratch("test.thread", (8,), like).data_ptr()
+    seen = []
+    thread = threading.Thread(
+        target=lambda: seen.append(workspace.scratch("test.thread", (8,), like).data_ptr()))
+    thread.start()
+    thread.join()
+    assert seen and seen[0] != mine
+    workspace.clear()
+    assert workspace.scratch("test.thread", (8,), like).numel() == 8
+
+
+def test_flush_denormals_restores_the_callers_mode() -> None:
+    tiny = torch.tensor(torch.finfo(torch.float32).tiny)
+    start = flushing()
+    try:
+        torch.set_flush_denormal(False)
+        assert not flushing() and float(tiny * 0.5) > 0  # a subnormal result
+        with flush_denormals():
+            assert float(tiny * 0.5) == 0 or not torch.set_flush_denormal(True)
+        assert not flushing()
+        if torch.set_flush_denormal(True):  # the caller's mode "on" is left on
+            with flush_denormals():
+                assert flushing()
+            assert flushing()
+    finally:
+        torch.set_flush_denormal(start)
