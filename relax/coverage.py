@@ -40,7 +40,7 @@ import torch
 
 from relax.base import GreedyState, SetFunction
 from relax.incidence import read_entries, read_weights
-from relax.products import GroupLayout, leave_one_out, leave_one_out_tangent
+from relax.products import GroupLayout, leave_one_out, leave_one_out_tangent, swap_index
 from relax.segments import Segments, expand_ranges, gather_rows
 from relax.workspace import scratch
 
@@ -74,7 +74,8 @@ class _ProductTables:
     :meth:`_TargetProducts._gains_vjp`): entry ``e`` reads element ``elements[e]``."""
 
     elements: torch.Tensor  # (E,) long, padding points at the zero slot n
-    neg_coeffs: torch.Tensor | None  # (E, 1): -c_iu; None when every c is 1
+    siblings: torch.Tensor  # (E,) long: elements with the entries of every pair exchanged
+    neg_coeffs: torch.Tensor | None  # (E, 1): -c of the sibling entry; None when all c = 1
     scale: torch.Tensor  # (E, 1): a_u c_iu, 0 on padding
     layout: GroupLayout  # the buckets' (targets, width), widths increasing
     constant: torch.Tensor | None  # (n + 1, 1): sum of a_u c_ju over one-element targets
@@ -277,9 +278,14 @@ class _TargetProducts(SetFunction):
         def cast(parts: list[torch.Tensor], dtype: torch.dtype) -> torch.Tensor:
             joined = torch.cat(parts) if parts else torch.zeros(0, dtype=dtype)
             return joined.to(device=xt.device, dtype=dtype)
+        # The trees take their factors pair-exchanged (gathered through ``siblings``): the
+        # first level's exchange then costs nothing.
+        swap = swap_index(sum(len(e) for e in elements))
         tables = _ProductTables(
             elements=cast(elements, torch.int64),
-            neg_coeffs=None if self._unit_coeffs else -cast(coeffs, xt.dtype).unsqueeze(-1),
+            siblings=cast(elements, torch.int64)[swap.to(xt.device)],
+            neg_coeffs=None if self._unit_coeffs else
+            -cast(coeffs, xt.dtype)[swap.to(xt.device)].unsqueeze(-1),
             scale=cast(scale, xt.dtype).unsqueeze(-1),
             layout=GroupLayout.of(blocks),
             constant=constant.to(device=xt.device, dtype=xt.dtype).unsqueeze(-1)
@@ -287,15 +293,15 @@ class _TargetProducts(SetFunction):
         self._cast_cache[key] = tables
         return tables
 
-    def _entry_factors(self, xt: torch.Tensor, tables: _ProductTables) -> torch.Tensor:
-        """``1 - c_iu x_i`` for every entry of the concatenated tables: ``(E, B)``, in the
-        scratch buffer ``coverage.factors``."""
-        gathered = _gather_into(xt, tables.elements, "coverage.factors")
-        if tables.neg_coeffs is not None:
-            gathered.mul_(tables.neg_coeffs)
-        else:
-            gathered.neg_()
-        return gathered.add_(1)
+    def _entry_factors(self, xt: torch.Tensor, rest: torch.Tensor, tables: _ProductTables
+                       ) -> torch.Tensor:
+        """``1 - c_iu x_i`` of every entry's sibling (the other entry of its pair) in the
+        concatenated tables: ``(E, B)``, in the scratch buffer ``coverage.factors``.
+        ``rest`` is ``1 - xt`` (padding row 1)."""
+        if tables.neg_coeffs is None:  # c = 1: gather the factors themselves
+            return _gather_into(rest, tables.siblings, "coverage.factors")
+        return _gather_into(xt, tables.siblings, "coverage.factors").mul_(
+            tables.neg_coeffs).add_(1)
 
     def _gains_vjp(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
         """Closed-form gains and their derivative, shared by both coverage functions.
@@ -313,21 +319,22 @@ class _TargetProducts(SetFunction):
         exact zeros (``x_i = 1``, ``p = 1``) need no special case, and no host
         synchronization is made. Targets touched by one element contribute the constant
         ``a_u c_ju`` to ``H`` and nothing to the derivative. The vjp keeps only ``x`` and
-        ``H``: it recomputes the factors (two passes) rather than holding them per step.
+        ``H``: it recomputes the factors (one to three passes) rather than holding them per
+        step.
         """
         xt = self._transposed(x)
         rows = xt.shape[1]
         tables = self._product_tables(xt)
+        rest_padded = torch.rsub(xt, 1)  # 1 - x, and 1 on the padding row
+        rest = rest_padded[:-1]
         hidden = xt.new_zeros(xt.shape)  # H, with the padding slot as the last row
         if tables.elements.numel():
-            factors = self._entry_factors(xt, tables)
-            loo = leave_one_out(factors, tables.layout,
-                                out=scratch("coverage.loo", tuple(factors.shape), factors))
-            hidden.index_add_(0, tables.elements, loo.mul_(tables.scale))
+            factors = self._entry_factors(xt, rest_padded, tables)
+            loo = leave_one_out(factors, tables.layout, tables.scale)  # in place
+            hidden.index_add_(0, tables.elements, loo)
             del factors, loo
         if tables.constant is not None:
             hidden.add_(tables.constant)
-        rest = torch.rsub(xt[:-1], 1)
         hidden = hidden[:-1]
         gains = self._untransposed(rest * hidden, x.shape)
 
@@ -336,15 +343,16 @@ class _TargetProducts(SetFunction):
             grad = -vt * hidden
             if tables.elements.numel():
                 y = torch.cat([vt * rest, vt.new_zeros((1, rows))], 0)
-                factors = self._entry_factors(xt, tables)
-                tangent = _gather_into(y, tables.elements, "coverage.tangent")
+                factors = self._entry_factors(xt, rest_padded, tables)
+                tangent = _gather_into(y, tables.siblings, "coverage.tangent")
+                sign = -1.0  # the tangent is y c, and D enters with a minus sign
                 if tables.neg_coeffs is not None:
-                    tangent.mul_(tables.neg_coeffs).neg_()
-                d = leave_one_out_tangent(factors, tangent, tables.layout,
-                                          out=scratch("coverage.d", tuple(factors.shape), factors))
+                    tangent.mul_(tables.neg_coeffs)  # -y c: the sign flips (one pass less)
+                    sign = 1.0
+                d = leave_one_out_tangent(factors, tangent, tables.layout, tables.scale)
                 spread = scratch("coverage.spread", tuple(xt.shape), xt).zero_()
-                spread.index_add_(0, tables.elements, d.mul_(tables.scale))
-                grad.sub_(spread[:-1])
+                spread.index_add_(0, tables.elements, d)
+                grad.add_(spread[:-1], alpha=sign)
             return self._untransposed(grad, x.shape)
 
         return gains, vjp

@@ -20,6 +20,13 @@ blocks of ``2w`` entries are aligned to the groups, so each tree level is a hand
 operations over one suffix, however many widths there are. Tensors are ``(E, B)``, one
 row per entry, the batch ``B`` last and contiguous (the layout of :mod:`relax.coverage`).
 
+Both functions take the factors *pair-exchanged* (``siblings[2r] = F[2r + 1]`` and
+``siblings[2r + 1] = F[2r]``, what a gather through exchanged indices gives at no extra
+cost): that is the first level of the tree, and the block products above it do not
+depend on the order. They work in place, on buffers the caller owns: at batch 256 one
+extra buffer of the size of the factors no longer fits a core's L2 cache, and out-of-place
+passes measured three times slower than in-place ones.
+
 Reference: the sibling-product scheme is the product form of a pairwise (tree)
 exclusive scan; Blelloch, "Prefix sums and their applications", 1990.
 """
@@ -28,6 +35,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 
@@ -68,7 +76,7 @@ class GroupLayout:
     def entries(self) -> int:
         return sum(count * width for count, width in self.groups)
 
-    @property
+    @cached_property
     def starts(self) -> list[int]:
         """``starts[k]``: where the groups of width ``>= 2^(k + 1)`` begin."""
         out, offset, level = [], 0, 1
@@ -80,17 +88,18 @@ class GroupLayout:
         return out
 
 
-def _check(factors: torch.Tensor, layout: GroupLayout, name: str) -> None:
-    if factors.dim() != 2 or factors.shape[0] != layout.entries:
+def _check(t: torch.Tensor, layout: GroupLayout, name: str) -> None:
+    if t.dim() != 2 or t.shape[0] != layout.entries:
         raise ValueError(f"{name}: expected an ({layout.entries}, batch) tensor, got shape "
-                         f"{tuple(factors.shape)}")
+                         f"{tuple(t.shape)}")
 
 
 _SWAPS: dict[tuple[int, torch.device], torch.Tensor] = {}
 
 
-def _swap_index(rows: int, device: torch.device) -> torch.Tensor:
+def swap_index(rows: int, device: torch.device | str = "cpu") -> torch.Tensor:
     """``[1, 0, 3, 2, ...]`` of length ``rows`` (even): exchanges adjacent rows (cached)."""
+    device = torch.device(device)
     key = (rows, device)
     index = _SWAPS.get(key)
     if index is None:
@@ -102,7 +111,7 @@ def _swap_index(rows: int, device: torch.device) -> torch.Tensor:
 def _swapped(t: torch.Tensor, name: str) -> torch.Tensor:
     """``t`` with adjacent rows exchanged, into the scratch buffer ``name``."""
     out = scratch(name, tuple(t.shape), t)
-    return torch.index_select(t, 0, _swap_index(t.shape[0], t.device), out=out)
+    return torch.index_select(t, 0, swap_index(t.shape[0], t.device), out=out)
 
 
 def _block_products(t: torch.Tensor, name: str) -> torch.Tensor:
@@ -111,75 +120,77 @@ def _block_products(t: torch.Tensor, name: str) -> torch.Tensor:
     return torch.mul(pairs[:, 0], pairs[:, 1], out=scratch(name, tuple(pairs[:, 0].shape), t))
 
 
-def leave_one_out(factors: torch.Tensor, layout: GroupLayout,
-                  out: torch.Tensor | None = None) -> torch.Tensor:
-    """``Q[g, l] = prod_{l' != l} F[g, l']`` within every group, without division.
+def _skip(starts: list[int], level: int) -> int:
+    """Blocks (of ``2^(level - 1)`` entries) between the suffixes of two levels."""
+    return (starts[level] - starts[level - 1]) >> (level - 1)
 
-    ``factors``: ``(layout.entries, B)``. Not recorded by autograd (in-place passes): the
-    closed-form derivatives of coverage functions use it. ``out``: an optional
-    preallocated result (not aliasing ``factors``).
+
+def leave_one_out(siblings: torch.Tensor, layout: GroupLayout,
+                  scale: torch.Tensor | None = None) -> torch.Tensor:
+    """``scale * Q``, ``Q[g, l] = prod_{l' != l} F[g, l']`` within every group, in place.
+
+    ``siblings``: ``(layout.entries, B)``, the factors pair-exchanged (module docstring);
+    overwritten with the result, which is returned. ``scale``: optional
+    ``(layout.entries, 1)`` weights. Division-free; not recorded by autograd (the
+    closed-form derivatives of coverage functions use it).
     """
-    _check(factors, layout, "factors")
-    if out is None:
-        out = torch.empty_like(factors)
+    _check(siblings, layout, "siblings")
     starts = layout.starts
-    batch = factors.shape[1]
+    batch = siblings.shape[1]
     if not starts or batch == 0:  # nothing to compute (views of 0 columns are ambiguous)
-        return out
-    torch.index_select(factors, 0, _swap_index(factors.shape[0], factors.device), out=out)
-    # products[r]: the product of block r (of 2^level entries) of the suffix starts[level]
-    products = factors
+        return siblings
+    # Every level's block products first (from the unscaled factors), then in place.
+    products, siblings_of = siblings, []
     for level in range(1, len(starts)):
-        block = 1 << level
-        products = _block_products(products[(starts[level] - starts[level - 1]) >> (level - 1):],
-                                   f"loo.p{level}")
-        sibling = _swapped(products, f"loo.s{level}")
-        out[starts[level]:].view(-1, block, batch).mul_(sibling.unsqueeze(1))
-    return out
+        products = _block_products(products[_skip(starts, level):], f"loo.p{level}")
+        siblings_of.append(_swapped(products, f"loo.s{level}"))
+    if scale is not None:
+        siblings.mul_(scale)
+    for level, sibling in enumerate(siblings_of, start=1):
+        siblings[starts[level]:].view(-1, 1 << level, batch).mul_(sibling.unsqueeze(1))
+    return siblings
 
 
-def leave_one_out_tangent(factors: torch.Tensor, tangent: torch.Tensor,
-                          layout: GroupLayout, out: torch.Tensor | None = None
+def leave_one_out_tangent(siblings: torch.Tensor, tangents: torch.Tensor,
+                          layout: GroupLayout, scale: torch.Tensor | None = None
                           ) -> torch.Tensor:
-    """``D[g, l] = sum_{j != l} T[g, j] prod_{i not in {j, l}} F[g, i]`` within groups.
+    """``scale * D``, ``D[g, l] = sum_{j != l} T[g, j] prod_{i not in {j, l}} F[g, i]``.
 
-    The derivative of :func:`leave_one_out` along ``tangent``, without division. Not
-    recorded by autograd. ``out``: an optional preallocated result.
+    The derivative of :func:`leave_one_out` along ``T``, division-free, in place:
+    ``tangents`` (``T`` pair-exchanged, like ``siblings``) is overwritten with the result
+    and returned; ``siblings`` is overwritten too (work space). Not recorded by autograd.
     """
-    _check(factors, layout, "factors")
-    _check(tangent, layout, "tangent")
-    if out is None:
-        out = torch.empty_like(factors)
+    _check(siblings, layout, "siblings")
+    _check(tangents, layout, "tangents")
     starts = layout.starts
-    batch = factors.shape[1]
+    batch = siblings.shape[1]
     if not starts or batch == 0:
-        return out
-    swap = _swap_index(factors.shape[0], factors.device)
-    torch.index_select(tangent, 0, swap, out=out)  # level 1: D = the sibling's tangent
-    if len(starts) == 1:
-        return out
-    first = starts[1]
-    # The leave-one-out products so far, for the groups of width >= 4.
-    values = scratch("tangent.values", tuple(factors[first:].shape), factors)
-    torch.index_select(factors[first:], 0, swap[: factors.shape[0] - first], out=values)
-    prod_v, prod_t = factors, tangent  # block (value, tangent) products of the suffix
+        return tangents
+    # Block (value, tangent) products of every level first, from the unscaled inputs:
+    # (a0, a0') (a1, a1') = (a0 a1, a0' a1 + a0 a1'), symmetric in the pair.
+    prod_v, prod_t, levels = siblings, tangents, []
     for level in range(1, len(starts)):
-        block = 1 << level
-        skip = (starts[level] - starts[level - 1]) >> (level - 1)
+        skip = _skip(starts, level)
         a = prod_v[skip:].view(-1, 2, batch)
         b = prod_t[skip:].view(-1, 2, batch)
-        # (a0, a0') (a1, a1') = (a0 a1, a0' a1 + a0 a1')
         next_t = torch.mul(b[:, 0], a[:, 1], out=scratch(f"tangent.t{level}",
                                                           tuple(a[:, 0].shape), a))
         next_t.addcmul_(a[:, 0], b[:, 1])
         prod_v = _block_products(prod_v[skip:], f"tangent.v{level}")
         prod_t = next_t
-        sib_v = _swapped(prod_v, f"tangent.sv{level}").unsqueeze(1)
-        sib_t = _swapped(prod_t, f"tangent.st{level}").unsqueeze(1)
-        d = out[starts[level]:].view(-1, block, batch)
-        v = values[starts[level] - first:].view(-1, block, batch)
+        levels.append((_swapped(prod_v, f"tangent.sv{level}").unsqueeze(1),
+                       _swapped(prod_t, f"tangent.st{level}").unsqueeze(1)))
+    # Level 1: D = the sibling's tangent, the values Q = the sibling's factor; both
+    # scaled (D is linear in the pair (D, Q) from here on).
+    if scale is not None:
+        tangents.mul_(scale)
+        if levels:
+            siblings[starts[1]:].mul_(scale[starts[1]:])
+    for level, (sib_v, sib_t) in enumerate(levels, start=1):
+        d = tangents[starts[level]:].view(-1, 1 << level, batch)
+        v = siblings[starts[level]:].view(-1, 1 << level, batch)
         # (Q, D) (P, P') = (Q P, D P + Q P') for the sibling block's product P.
         d.mul_(sib_v).addcmul_(v, sib_t)
         if level + 1 < len(starts):
             v.mul_(sib_v)
-    return out
+    return tangents

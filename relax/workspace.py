@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import threading
+from typing import Any
 
 import torch
 
@@ -32,14 +33,18 @@ def scratch(name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tens
     """
     if like.device.type != "cpu":
         return torch.empty(shape, dtype=like.dtype, device=like.device)
-    buffers: dict[tuple[str, torch.dtype], torch.Tensor] = _local.__dict__.setdefault(
+    buffers: dict[tuple[Any, ...], torch.Tensor] = _local.__dict__.setdefault(
         "buffers", {})
-    size = math.prod(shape)
     key = (name, like.dtype)
     buffer = buffers.get(key)
-    if buffer is None or buffer.numel() < size:
-        buffer = buffers[key] = torch.empty(size, dtype=like.dtype)
-    return buffer[:size].view(shape)
+    if buffer is not None and buffer.shape == shape:
+        return buffer  # the common case in a loop: no view to make
+    size = math.prod(shape)
+    storage = buffers.get((name, like.dtype, "storage"))
+    if storage is None or storage.numel() < size:
+        storage = buffers[(name, like.dtype, "storage")] = torch.empty(size, dtype=like.dtype)
+    view = buffers[key] = storage[:size].view(shape)
+    return view
 
 
 def clear() -> None:

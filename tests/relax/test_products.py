@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from relax.products import GroupLayout, leave_one_out, leave_one_out_tangent
+from relax.products import GroupLayout, leave_one_out, leave_one_out_tangent, swap_index
 
 F64 = torch.float64
 LAYOUTS = [((3, 2),), ((2, 4),), ((4, 2), (3, 4), (2, 8)), ((1, 2), (2, 16)),
@@ -40,15 +40,23 @@ def _factors(layout: GroupLayout, seed: int) -> torch.Tensor:
     return factors
 
 
+def _siblings(t: torch.Tensor) -> torch.Tensor:
+    """``t`` pair-exchanged, as the functions take it (a copy)."""
+    return t[swap_index(t.shape[0])].clone()
+
+
 @pytest.mark.parametrize("groups", LAYOUTS)
 def test_leave_one_out_is_the_product_of_the_others(groups) -> None:
     layout = GroupLayout.of(groups)
     factors = _factors(layout, len(groups))
     want = _brute(factors, layout)
-    torch.testing.assert_close(leave_one_out(factors, layout), want, rtol=1e-13, atol=1e-15)
-    out = torch.full_like(factors, float("nan"))
-    assert leave_one_out(factors, layout, out=out) is out
-    torch.testing.assert_close(out, want, rtol=1e-13, atol=1e-15)
+    buffer = _siblings(factors)
+    got = leave_one_out(buffer, layout)
+    assert got is buffer  # in place
+    torch.testing.assert_close(got, want, rtol=1e-13, atol=1e-15)
+    scale = torch.rand((layout.entries, 1), dtype=F64)
+    torch.testing.assert_close(leave_one_out(_siblings(factors), layout, scale), scale * want,
+                               rtol=1e-13, atol=1e-15)
 
 
 @pytest.mark.parametrize("groups", LAYOUTS)
@@ -58,8 +66,14 @@ def test_tangent_is_the_directional_derivative(groups) -> None:
     tangent = torch.randn(factors.shape, generator=torch.Generator().manual_seed(7),
                           dtype=F64)
     _, want = torch.func.jvp(lambda f: _brute(f, layout), (factors,), (tangent,))
-    got = leave_one_out_tangent(factors, tangent, layout)
+    buffer = _siblings(tangent)
+    got = leave_one_out_tangent(_siblings(factors), buffer, layout)
+    assert got is buffer
     torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-14)
+    scale = torch.rand((layout.entries, 1), dtype=F64)
+    torch.testing.assert_close(
+        leave_one_out_tangent(_siblings(factors), _siblings(tangent), layout, scale),
+        scale * want, rtol=1e-12, atol=1e-14)
     # The leave-two-out sum written out for the last entry (two zeros in its group).
     width = layout.groups[-1][1]
     f, t = factors[-width:, 1], tangent[-width:, 1]
@@ -79,15 +93,15 @@ def test_layout_starts_and_validation() -> None:
 
 def test_float32_stays_finite_at_zeros() -> None:
     layout = GroupLayout.of([(2, 8)])
-    factors = torch.zeros((16, 4))
-    out = leave_one_out_tangent(factors, torch.ones_like(factors), layout)
+    out = leave_one_out_tangent(torch.zeros((16, 4)), torch.ones((16, 4)), layout)
     assert torch.isfinite(out).all() and (out == 0).all()
-    assert (leave_one_out(factors, layout) == 0).all()
+    assert (leave_one_out(torch.zeros((16, 4)), layout) == 0).all()
+    assert swap_index(6).tolist() == [1, 0, 3, 2, 5, 4]
 
 
 def test_bad_shapes_name_the_argument() -> None:
     layout = GroupLayout.of([(1, 4)])
-    with pytest.raises(ValueError, match=r"factors: expected an \(4, batch\)"):
+    with pytest.raises(ValueError, match=r"siblings: expected an \(4, batch\)"):
         leave_one_out(torch.ones(3, 1), layout)
-    with pytest.raises(ValueError, match="tangent: expected"):
+    with pytest.raises(ValueError, match="tangents: expected"):
         leave_one_out_tangent(torch.ones(4, 1), torch.ones(4), layout)
