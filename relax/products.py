@@ -108,16 +108,32 @@ def swap_index(rows: int, device: torch.device | str = "cpu") -> torch.Tensor:
     return index
 
 
-def _swapped(t: torch.Tensor, name: str) -> torch.Tensor:
-    """``t`` with adjacent rows exchanged, into the scratch buffer ``name``."""
-    out = scratch(name, tuple(t.shape), t)
-    return torch.index_select(t, 0, swap_index(t.shape[0], t.device), out=out)
+def _sibling_products(prev: torch.Tensor, name: str) -> torch.Tensor:
+    """Pair-exchanged block products one level up, from pair-exchanged ones.
+
+    ``prev[2r], prev[2r + 1]`` are the products of blocks ``2r + 1`` and ``2r``; the
+    result ``out[2q]`` is the product of block pair ``2q + 1`` (``prev[4q + 2] prev[4q + 3]``)
+    and ``out[2q + 1]`` that of pair ``2q``: two half passes, no exchange needed.
+    """
+    quads = prev.view(-1, 2, 2, prev.shape[1])
+    out = scratch(name, (quads.shape[0] * 2, prev.shape[1]), prev)
+    halves = out.view(-1, 2, prev.shape[1])
+    torch.mul(quads[:, 1, 0], quads[:, 1, 1], out=halves[:, 0])
+    torch.mul(quads[:, 0, 0], quads[:, 0, 1], out=halves[:, 1])
+    return out
 
 
-def _block_products(t: torch.Tensor, name: str) -> torch.Tensor:
-    """Products of adjacent row pairs: ``(2 R, B) -> (R, B)``, into ``name``."""
-    pairs = t.view(t.shape[0] // 2, 2, t.shape[1])
-    return torch.mul(pairs[:, 0], pairs[:, 1], out=scratch(name, tuple(pairs[:, 0].shape), t))
+def _sibling_tangent_products(prev_v: torch.Tensor, prev_t: torch.Tensor, name: str
+                              ) -> torch.Tensor:
+    """The tangents of :func:`_sibling_products`: ``(a, a') (b, b') -> a' b + a b'``."""
+    qv = prev_v.view(-1, 2, 2, prev_v.shape[1])
+    qt = prev_t.view(-1, 2, 2, prev_t.shape[1])
+    out = scratch(name, (qv.shape[0] * 2, prev_v.shape[1]), prev_v)
+    halves = out.view(-1, 2, prev_v.shape[1])
+    for half, source in ((0, 1), (1, 0)):
+        torch.mul(qt[:, source, 0], qv[:, source, 1], out=halves[:, half])
+        halves[:, half].addcmul_(qv[:, source, 0], qt[:, source, 1])
+    return out
 
 
 def _skip(starts: list[int], level: int) -> int:
@@ -139,11 +155,11 @@ def leave_one_out(siblings: torch.Tensor, layout: GroupLayout,
     batch = siblings.shape[1]
     if not starts or batch == 0:  # nothing to compute (views of 0 columns are ambiguous)
         return siblings
-    # Every level's block products first (from the unscaled factors), then in place.
+    # Every level's (pair-exchanged) block products first, from the unscaled factors.
     products, siblings_of = siblings, []
     for level in range(1, len(starts)):
-        products = _block_products(products[_skip(starts, level):], f"loo.p{level}")
-        siblings_of.append(_swapped(products, f"loo.s{level}"))
+        products = _sibling_products(products[_skip(starts, level):], f"loo.p{level}")
+        siblings_of.append(products)
     if scale is not None:
         siblings.mul_(scale)
     for level, sibling in enumerate(siblings_of, start=1):
@@ -166,20 +182,14 @@ def leave_one_out_tangent(siblings: torch.Tensor, tangents: torch.Tensor,
     batch = siblings.shape[1]
     if not starts or batch == 0:
         return tangents
-    # Block (value, tangent) products of every level first, from the unscaled inputs:
-    # (a0, a0') (a1, a1') = (a0 a1, a0' a1 + a0 a1'), symmetric in the pair.
+    # Pair-exchanged block (value, tangent) products of every level first, from the
+    # unscaled inputs: (a0, a0') (a1, a1') = (a0 a1, a0' a1 + a0 a1').
     prod_v, prod_t, levels = siblings, tangents, []
     for level in range(1, len(starts)):
         skip = _skip(starts, level)
-        a = prod_v[skip:].view(-1, 2, batch)
-        b = prod_t[skip:].view(-1, 2, batch)
-        next_t = torch.mul(b[:, 0], a[:, 1], out=scratch(f"tangent.t{level}",
-                                                          tuple(a[:, 0].shape), a))
-        next_t.addcmul_(a[:, 0], b[:, 1])
-        prod_v = _block_products(prod_v[skip:], f"tangent.v{level}")
-        prod_t = next_t
-        levels.append((_swapped(prod_v, f"tangent.sv{level}").unsqueeze(1),
-                       _swapped(prod_t, f"tangent.st{level}").unsqueeze(1)))
+        prod_t = _sibling_tangent_products(prod_v[skip:], prod_t[skip:], f"tangent.t{level}")
+        prod_v = _sibling_products(prod_v[skip:], f"tangent.v{level}")
+        levels.append((prod_v.unsqueeze(1), prod_t.unsqueeze(1)))
     # Level 1: D = the sibling's tangent, the values Q = the sibling's factor; both
     # scaled (D is linear in the pair (D, Q) from here on).
     if scale is not None:
