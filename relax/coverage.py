@@ -372,6 +372,11 @@ class _TargetProducts(SetFunction):
         return GreedyState(self, like)
 
 
+def _has_zero(factors: torch.Tensor) -> bool:
+    """Whether any factor ``1 - c x`` is <= 0 (one pass and one sync; usually False)."""
+    return factors.numel() > 0 and bool(factors.amin() <= 0)
+
+
 def _gather_into(t: torch.Tensor, index: torch.Tensor, name: str) -> torch.Tensor:
     """``t[index]`` for a ``(rows, B)`` block, written into the scratch buffer ``name``."""
     out = scratch(name, (index.shape[0], t.shape[1]), t)
@@ -541,6 +546,8 @@ class WeightedCoverage(_TargetProducts):
 
     has_lp_relaxation = True
     _unit_coeffs = True
+    # Batch rows from which gains_vjp uses the shared leave-one-out trees (measured).
+    tree_rows = 16
 
     def __init__(self, incidence: object, weights: object = None,
                  num_targets: int | None = None) -> None:
@@ -557,6 +564,59 @@ class WeightedCoverage(_TargetProducts):
 
     def _incidence(self) -> Any:
         return self._segments.incidence(coeffs=False)
+
+    def _gains_vjp(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
+        # Few batch rows: two sparse products per derivative (below) beat the per-entry
+        # trees of the shared path, which pay off on wide batches (bench B1-B3).
+        if math.prod(x.shape[:-1]) >= self.tree_rows:
+            return super()._gains_vjp(x)
+        return self._gains_vjp_sparse(x)
+
+    def _gains_vjp_sparse(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
+        """Closed-form derivative through sparse products: with ``V = A^T v`` and
+        ``dP_u = a_u V_u``,
+
+            d gains / dx_i (v) = -sum_{u in T_i} dP_u prod_{l != i, l covers u} (1 - x_l)
+                               = -(A (dP * P))_i / (1 - x_i)      for x_i < 1,
+
+        two sparse products and no per-entry work. At ``x_i = 1`` the leave-one-out product
+        is the product of the other factors, non-zero only where ``i`` is the target's one
+        zero factor: ``-(A (dP * Pnz * [zeros_u = 1]))_i``. Dividing by ``1 - x_i`` loses no
+        accuracy: every ``P_u`` with ``u in T_i`` carries the factor ``1 - x_i``.
+        """
+        xt = self._transposed(x)
+        weights = self._covered_weights(x).unsqueeze(-1)
+        buckets = self._buckets(xt)
+        factors = [(key, bucket, self._bucket_factors(xt, key, bucket))
+                   for key, bucket in buckets]
+        miss = self._per_target(xt, [(k, b, t.prod(1)) for k, b, t in factors], 1.0)
+        incidence = self._incidence()
+        gains = self._untransposed(incidence.apply(weights * miss), x.shape)
+        alone = None
+        if any(_has_zero(t) for _, _, t in factors):
+            zero = [(k, b, t == 0) for k, b, t in factors]
+            count = self._per_target(xt, [(k, b, z.sum(1)) for k, b, z in zero], 0)
+            nonzero = self._per_target(
+                xt, [(k, b, torch.where(z, torch.ones_like(t), t).prod(1))
+                     for (k, b, z), (_, _, t) in zip(zero, factors, strict=True)], 1.0)
+            alone = nonzero * (count == 1)
+            del zero
+        del factors
+        rest = torch.rsub(xt[:-1], 1)  # (n, B)
+        rows = xt.shape[1]
+
+        def vjp(v: torch.Tensor) -> torch.Tensor:
+            vt = v.to(x.dtype).reshape(rows, self._n).T
+            dmiss = weights * incidence.transposed.apply(vt)  # dP_u
+            spread = incidence.apply(dmiss * miss)
+            if alone is None:
+                return self._untransposed(-spread / rest, x.shape)
+            at_one = rest == 0
+            grad = torch.where(at_one, -incidence.apply(dmiss * alone),
+                               -spread / torch.where(at_one, torch.ones_like(rest), rest))
+            return self._untransposed(grad, x.shape)
+
+        return gains, vjp
 
     def lp_relaxation(self, x: Any) -> tuple[Any, list[Any]]:
         """``sum_u a_u min(1, sum_i A_iu x_i)``: concave, exact at 0/1 points."""
