@@ -785,8 +785,12 @@ def _scaled(value: float | None, factor: float) -> float | None:
     return None if value is None else value * factor
 
 
-def render_markdown(report: dict[str, Any]) -> str:
-    """The report as a Markdown page (the benchmarks, their targets, the provenance)."""
+def render_markdown(report: dict[str, Any], figures: dict[str, str] | None = None) -> str:
+    """The report as a Markdown page (the benchmarks, their targets, the provenance).
+
+    ``figures``: an image path per benchmark name, shown after its tables
+    (:func:`comparisons.report.write_report` draws them from ``bench.json``).
+    """
     meta = report["meta"]
     lines = ["# Performance", "",
              f"Written by `{meta['command']}`"
@@ -807,6 +811,8 @@ def render_markdown(report: dict[str, Any]) -> str:
         lines += [f"Settings: {settings}.", ""]
         for header, rows in _tables(name, result):
             lines += _md_table(header, rows) + [""]
+        if figures and name in figures:
+            lines += [f"![{name}]({figures[name]})", ""]
         if name == "B3" and result.get("scaling_exponent"):
             lines += ["Time against nnz (exponent between the two sizes): " + ", ".join(
                 f"{case} {_fmt(e)}" for case, e in result["scaling_exponent"].items()) + ".", ""]

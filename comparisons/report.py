@@ -9,6 +9,9 @@ writes, for whatever the run holds:
 * ``e1_algorithms.md``: the D-CSG/CSG and NG/CSG ratio distributions and runtime ratio;
 * ``e2_qualitative.md``: the decision boundaries and the seed's Fig. 4-like figure;
 * ``results.csv``: every cell row;
+* ``performance.md`` (from a ``diffsub bench`` folder, which holds ``bench.json``): the
+  benchmark tables and targets, with figures of B2's per-instance times and B3's scaling,
+  and ``bench.json`` copied beside it;
 
 each page ending with the run's machine, versions, git commit and wall time.
 """
@@ -289,13 +292,73 @@ def _e2(records: list[dict[str, Any]], out: Path, footer: str) -> Path:
     return page
 
 
+def _b2_figure(result: dict[str, Any], out: Path) -> str:
+    plt = _plt()
+    functions = list(dict.fromkeys(r["function"] for r in result["rows"]))
+    fig, axes = plt.subplots(1, len(functions), figsize=(5.5 * len(functions), 3.8),
+                             squeeze=False)
+    for ax, function in zip(axes[0], functions, strict=True):
+        rows = [r for r in result["rows"] if r["function"] == function]
+        names = [r["solver"] for r in rows]
+        forward = np.array([r["forward_ms_per_instance"] for r in rows])
+        backward = np.array([r["backward_ms_per_instance"] or 0.0 for r in rows])
+        ax.barh(names, forward, label="forward", color="tab:blue")
+        ax.barh(names, backward, left=forward, label="backward", color="tab:orange")
+        ax.set_xscale("log")
+        ax.invert_yaxis()
+        ax.set_xlabel("ms per instance (log scale)")
+        ax.set_title(f"B2, {function}")
+        ax.legend(loc="lower right", fontsize=8)
+    _save(plt, fig, out, "performance_b2.png")
+    return "figures/performance_b2.png"
+
+
+def _b3_figure(result: dict[str, Any], out: Path) -> str:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    cases = list(dict.fromkeys(r["case"] for r in result["rows"]))
+    for case in cases:
+        rows = sorted((r for r in result["rows"] if r["case"] == case), key=lambda r: r["nnz"])
+        ax.plot([r["nnz"] for r in rows], [r["seconds"] for r in rows], marker="o", label=case)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("incidences (nnz)")
+    ax.set_ylabel("seconds per solve (batch 1)")
+    ax.set_title(f"B3, k = {result['settings'].get('k', '?')}")
+    ax.legend(fontsize=8)
+    _save(plt, fig, out, "performance_b3.png")
+    return "figures/performance_b3.png"
+
+
+def _performance(bench_json: Path, out: Path) -> Path:
+    """``performance.md`` (and its figures) from a ``diffsub bench`` result."""
+    from comparisons.bench import render_markdown
+
+    report = json.loads(bench_json.read_text())
+    figures: dict[str, str] = {}
+    benchmarks = report.get("benchmarks", {})
+    for name, draw in (("B2", _b2_figure), ("B3", _b3_figure)):
+        result = benchmarks.get(name, {})
+        if result.get("rows"):
+            figures[name] = draw(result, out)
+    page = out / "performance.md"
+    page.write_text(render_markdown(report, figures))
+    if bench_json.resolve() != (out / "bench.json").resolve():
+        (out / "bench.json").write_text(bench_json.read_text())
+    return page
+
+
 def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
     """Write the pages and figures for the run in ``run_dir``; returns the pages."""
     run_dir = Path(run_dir)
     db = run_dir / "results.sqlite"
-    if not db.exists():
-        raise FileNotFoundError(f"run_dir: no results.sqlite in {run_dir}")
     out = Path(out_dir) if out_dir is not None else run_dir / "report"
+    if not db.exists():
+        if (run_dir / "bench.json").exists():
+            out.mkdir(parents=True, exist_ok=True)
+            return [_performance(run_dir / "bench.json", out)]
+        raise FileNotFoundError(f"run_dir: no results.sqlite (a sweep) or bench.json "
+                                f"(diffsub bench) in {run_dir}")
     out.mkdir(parents=True, exist_ok=True)
     pages = []
     with ResultStore(db) as store:

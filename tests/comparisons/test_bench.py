@@ -91,6 +91,19 @@ def test_tiny_run_through_the_function(tmp_path: Path) -> None:
     assert data["benchmarks"]["B1"]["rows"][0]["case"] == "csg"
     summary = "\n".join(lines)
     assert "target:" in summary and "bench.json" in summary
+    # The report turns the folder into the docs page, with figures drawn from bench.json.
+    from comparisons.report import write_report
+
+    pages = write_report(tmp_path / "out", tmp_path / "site")
+    assert pages == [tmp_path / "site" / "performance.md"]
+    page = pages[0].read_text()
+    assert page.startswith("# Performance\n") and "## Provenance" in page
+    for name in ("b2", "b3"):
+        assert f"](figures/performance_{name}.png)" in page
+        assert (tmp_path / "site" / "figures" / f"performance_{name}.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "site" / "bench.json").read_text()) == data
+    with pytest.raises(FileNotFoundError, match=r"bench\.json"):
+        write_report(tmp_path / "site" / "figures")
 
 
 def test_tiny_run_through_the_cli(tmp_path: Path) -> None:
