@@ -113,8 +113,8 @@ class SetFunction(ABC):
         with a closed-form derivative (``has_closed_form_vjp``) evaluate ``vjp`` from a few
         quantities kept from the forward. The default recomputes ``gains`` under autograd
         inside ``vjp``, so it suits deterministic functions only (``exact_multilinear``).
-        ``v`` has the shape of ``x``; so has the result. ``check``: as in
-        :meth:`multilinear`.
+        ``v`` has the shape of ``x``; so has the result, a fresh tensor the caller may
+        update in place. ``check``: as in :meth:`multilinear`.
         """
         x = self._point(x, check).detach()
         return self._gains_vjp(x)

@@ -115,6 +115,27 @@ def _step(gains: torch.Tensor, s: torch.Tensor, penalty: torch.Tensor, stop: tor
     return s + q[..., :-1] * rest, p, q
 
 
+def _step_in_place(gains: torch.Tensor, s: torch.Tensor, penalty: torch.Tensor, tau: float,
+                   hard: bool, noise: torch.Tensor | None
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_step` without a graph, in fewer passes: ``(s_next, rest, p, q)``.
+
+    The logits are written into one buffer (stop column 0) and scaled in place; ``rest``
+    (``1 - s``) is returned for the backward, which needs it rather than ``s``.
+    """
+    rest = torch.rsub(s, 1)
+    logits = torch.empty(s.shape[:-1] + (s.shape[-1] + 1,), dtype=s.dtype, device=s.device)
+    torch.addcmul(gains, penalty, rest, value=-1, out=logits[..., :-1])
+    logits[..., -1:].zero_()
+    if noise is not None:
+        logits.add_(noise)
+    p = torch.softmax(logits.mul_(1 / tau), dim=-1)
+    q = p
+    if hard:
+        q = torch.zeros_like(p).scatter_(-1, p.argmax(-1, keepdim=True), 1.0)
+    return torch.addcmul(s, q[..., :-1], rest), rest, p, q
+
+
 def unroll(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
            noise: list[torch.Tensor] | None = None) -> torch.Tensor:
     """D-CSG recorded by autograd (differentiable to any order): the reference path."""
@@ -160,14 +181,12 @@ def _forward_block(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
     f = problem.f
     penalty = 2 * problem.lam * w
     s = torch.zeros_like(w)
-    stop = torch.zeros(w.shape[:-1] + (1,), dtype=w.dtype, device=w.device)
     tape = []
     for i in range(problem.budget):
         gains, vjp = f.gains_vjp(s, check=False)
-        s_next, p, q = _step(gains, s, penalty, stop, tau, hard,
-                             None if noise is None else noise[i])
-        tape.append((s, p, q, vjp))
-        s = s_next
+        s, rest, p, q = _step_in_place(gains, s, penalty, tau, hard,
+                                       None if noise is None else noise[i])
+        tape.append((rest, p, q, vjp))
     return s, tape
 
 
@@ -178,13 +197,15 @@ def _backward_block(problem: Problem, w: torch.Tensor, grad: torch.Tensor,
     penalty = lam2 * w
     gs = grad.to(w.dtype)
     gw = torch.zeros_like(w)
-    for s, p, q, vjp in reversed(tape):
-        rest = torch.rsub(s, 1)
+    for rest, p, q, vjp in reversed(tape):
         pn = p[..., :-1]
         dq = gs * rest
-        dz = pn * (dq - (pn * dq).sum(-1, keepdim=True)) / tau
-        gs = gs * torch.rsub(q[..., :-1], 1) + vjp(dz) + penalty * dz
-        gw = gw - lam2 * dz * rest
+        # dz = p (dq - <p, dq>) / tau, the softmax's backward (the stop logit is constant)
+        dz = torch.sub(dq, torch.linalg.vecdot(pn, dq).unsqueeze(-1)).mul_(pn).mul_(1 / tau)
+        # gs' = gs (1 - q) + vjp_gains(dz) + 2 lam w dz
+        gs_next = vjp(dz).addcmul_(penalty, dz).add_(gs).addcmul_(gs, q[..., :-1], value=-1)
+        gw.addcmul_(dz, rest, value=-lam2)
+        gs = gs_next
     return gw
 
 
