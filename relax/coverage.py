@@ -137,10 +137,16 @@ class _TargetProducts(SetFunction):
         tag, buckets = self._segments.buckets_for(xt.shape[1])
         return [(f"{tag}{i}", bucket) for i, bucket in enumerate(buckets)]
 
-    def _bucket_factors(self, xt: torch.Tensor, key: str, bucket: Any) -> torch.Tensor:
-        """``1 - c_iu x_i`` for one bucket: ``(m_b, L, B)``."""
+    def _bucket_factors(self, xt: torch.Tensor, key: str, bucket: Any,
+                        rest: torch.Tensor | None = None) -> torch.Tensor:
+        """``1 - c_iu x_i`` for one bucket: ``(m_b, L, B)``. ``rest``: ``1 - xt`` when the
+        caller has it (unit coefficients then gather the factors directly, one pass less
+        per bucket)."""
         table = self._cast("e" + key, bucket.elements, xt, floating=False)
-        gathered = gather_rows(xt, table.reshape(-1)).reshape(table.shape + (xt.shape[1],))
+        shape = table.shape + (xt.shape[1],)
+        if self._unit_coeffs and rest is not None:
+            return gather_rows(rest, table.reshape(-1)).reshape(shape)
+        gathered = gather_rows(xt, table.reshape(-1)).reshape(shape)
         # torch.rsub(t, 1) is 1 - t without the Python-level operator wrapper (hot path).
         if self._unit_coeffs:
             return torch.rsub(gathered, 1)
@@ -178,8 +184,9 @@ class _TargetProducts(SetFunction):
     def _miss(self, xt: torch.Tensor) -> torch.Tensor:
         """``P_u = prod_i (1 - c_iu x_i)`` for the covered targets: ``(m', B)``."""
         parts = []
+        rest = torch.rsub(xt, 1) if self._unit_coeffs else None  # (n + 1, B): cheap
         for key, bucket in self._buckets(xt):
-            factors = self._bucket_factors(xt, key, bucket)
+            factors = self._bucket_factors(xt, key, bucket, rest)
             parts.append((key, bucket,
                           factors[:, 0] if factors.shape[1] == 1 else factors.prod(1)))
         return self._per_target(xt, parts, 1.0)
@@ -370,11 +377,6 @@ class _TargetProducts(SetFunction):
         if rows * self._segments.padded_size() >= self.incremental_threshold:
             return CoverageGreedyState(self, like)
         return GreedyState(self, like)
-
-
-def _has_zero(factors: torch.Tensor) -> bool:
-    """Whether any factor ``1 - c x`` is <= 0 (one pass and one sync; usually False)."""
-    return factors.numel() > 0 and bool(factors.amin() <= 0)
 
 
 def _gather_into(t: torch.Tensor, index: torch.Tensor, name: str) -> torch.Tensor:
@@ -586,14 +588,16 @@ class WeightedCoverage(_TargetProducts):
         """
         xt = self._transposed(x)
         weights = self._covered_weights(x).unsqueeze(-1)
-        buckets = self._buckets(xt)
-        factors = [(key, bucket, self._bucket_factors(xt, key, bucket))
-                   for key, bucket in buckets]
+        rest_padded = torch.rsub(xt, 1)
+        factors = [(key, bucket, self._bucket_factors(xt, key, bucket, rest_padded))
+                   for key, bucket in self._buckets(xt)]
         miss = self._per_target(xt, [(k, b, t.prod(1)) for k, b, t in factors], 1.0)
         incidence = self._incidence()
         gains = self._untransposed(incidence.apply(weights * miss), x.shape)
         alone = None
-        if any(_has_zero(t) for _, _, t in factors):
+        # A zero factor (x_i = 1) makes its product zero: checking the m' products is
+        # cheaper than the entries (an underflow to 0 only takes the exact path needlessly).
+        if miss.numel() and bool((miss == 0).any()):
             zero = [(k, b, t == 0) for k, b, t in factors]
             count = self._per_target(xt, [(k, b, z.sum(1)) for k, b, z in zero], 0)
             nonzero = self._per_target(
@@ -602,7 +606,7 @@ class WeightedCoverage(_TargetProducts):
             alone = nonzero * (count == 1)
             del zero
         del factors
-        rest = torch.rsub(xt[:-1], 1)  # (n, B)
+        rest = rest_padded[:-1]  # (n, B)
         rows = xt.shape[1]
 
         def vjp(v: torch.Tensor) -> torch.Tensor:
