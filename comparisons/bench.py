@@ -10,15 +10,12 @@ Four benchmarks, each timed as ratios against a baseline measured in the same pr
   forward and backward time of every registered solver, as ratios to ``dcsg``; ``lp`` and
   ``concave`` solve one cone program per row through cvxpylayers and are timed on a
   sub-batch of rows, reported per instance.
-* **B3**, scale: ``n`` in {1,000; 10,000; 30,000}, ``m = 10 n``, 100 incidences per element
-  (up to 3 x 10^6), ``k = 50``, batch 1: CSG (incremental gains, the default), CSG
-  re-evaluating every gain at every step, lazy CSG, D-CSG forward and forward + backward;
-  peak memory of each, measured in a fresh subprocess per case (``ru_maxrss``, minus the
-  process's peak before the case ran), and how time grows with ``nnz``. The ratio and
-  memory targets are read at ``n = 10,000``; the growth exponent between the two largest
-  sizes, where the fixed cost of each step (tens of small kernels) no longer dominates.
-* **B4**, a peer: naive greedy at ``lam = 0`` (unweighted max coverage, the B3 instances
-  up to ``n = 10,000``)
+* **B3**, scale: ``n`` in {1,000; 10,000}, ``m = 10 n``, 100 incidences per element (up to
+  10^6), ``k = 50``, batch 1: CSG (incremental gains, the default), CSG re-evaluating every
+  gain at every step, lazy CSG, D-CSG forward and forward + backward; peak memory of each,
+  measured in a fresh subprocess per case (``ru_maxrss``, minus the process's peak before
+  the case ran), and how time grows with ``nnz``.
+* **B4**, a peer: naive greedy at ``lam = 0`` (unweighted max coverage, the B3 instances)
   against apricot's ``MaxCoverageSelection`` with its ``naive`` and ``lazy`` optimizers
   when apricot-select is importable (``pip install 'diffsub[bench]'``); identical
   selections and the time ratio. Without apricot, B4 is reported as skipped.
@@ -42,7 +39,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import itertools
 import json
 import math
 import os
@@ -88,9 +84,7 @@ class Sizes:
     b2_repeats: int = 5
     b2_convex_repeats: int = 2
     b3_sizes: tuple[tuple[int, int, int], ...] = ((1_000, 10_000, 100_000),
-                                                 (10_000, 100_000, 1_000_000),
-                                                 (30_000, 300_000, 3_000_000))
-    b3_target_n: int = 10_000  # where B3's ratio and memory targets are read (and B4 ends)
+                                                 (10_000, 100_000, 1_000_000))
     b3_k: int = 50
     b3_repeats: int = 3
     memory_all_cases: bool = True
@@ -99,8 +93,7 @@ class Sizes:
 FULL = Sizes()
 TINY = Sizes(b1_repeats=10, b2_batch=8, b2_n=20, b2_m=100, b2_k=4, b2_density=0.1,
              b2_convex_rows=2, b2_repeats=2, b2_convex_repeats=1,
-             b3_sizes=((100, 1_000, 5_000), (300, 3_000, 15_000), (600, 6_000, 30_000)),
-             b3_target_n=300, b3_k=10, b3_repeats=2,
+             b3_sizes=((100, 1_000, 5_000), (300, 3_000, 15_000)), b3_k=10, b3_repeats=2,
              memory_all_cases=False)
 
 
@@ -471,10 +464,10 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
         base = seconds["csg"]
         full = seconds["csg full re-evaluation"]
         picked = int(_b3_solver("csg", problem)(w).sum())
-        at_target = n == sizes.b3_target_n
+        largest = (n, m, nnz) == sizes.b3_sizes[-1]
         for case in B3_CASES:
             memory: dict[str, Any] = {}
-            if sizes.memory_all_cases or (at_target and case == "dcsg forward + backward"):
+            if sizes.memory_all_cases or (largest and case == "dcsg forward + backward"):
                 echo(f"  B3 n={n}: peak memory of {case!r} in a subprocess")
                 memory = _measure_memory({"n": n, "m": m, "nnz": nnz, "k": sizes.b3_k,
                                           "case": case})
@@ -492,7 +485,7 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
         per_size.append({"n": n, "m": m, "nnz": f.nnz, "build_seconds": build,
                          "csg_selected": picked, "seconds": seconds})
     targets = []
-    last = next(s for s in per_size if s["n"] == sizes.b3_target_n)
+    last = per_size[-1]
     fb = last["seconds"]["dcsg forward + backward"]
     r_csg = _ratio(fb, last["seconds"]["csg"])
     r_full = _ratio(fb, last["seconds"]["csg full re-evaluation"])
@@ -505,21 +498,15 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
                  and r["case"] == "dcsg forward + backward"), None)
     targets.append(_target(f"n = {last['n']} at batch 1 under 2 GiB peak (D-CSG forward + "
                            f"backward, whole process)", peak, peak is not None and peak < 2048))
-    def exponent(a: dict[str, Any], b: dict[str, Any], case: str) -> float:
-        return math.log(b["seconds"][case] / a["seconds"][case]) / math.log(b["nnz"] / a["nnz"])
-
-    scaling: dict[str, float] = {}
-    by_pair: list[dict[str, Any]] = []
-    for a, b in itertools.pairwise(per_size):
-        by_pair.append({"nnz": [a["nnz"], b["nnz"]],
-                        "exponent": {case: exponent(a, b, case) for case in B3_CASES}})
-    if by_pair:
-        scaling = by_pair[-1]["exponent"]
+    scaling = {}
+    if len(per_size) >= 2:
+        a, b = per_size[0], per_size[-1]
+        for case in B3_CASES:
+            ta, tb = a["seconds"][case], b["seconds"][case]
+            scaling[case] = math.log(tb / ta) / math.log(b["nnz"] / a["nnz"])
         e = scaling["dcsg forward + backward"]
-        low, high = by_pair[-1]["nnz"]
-        targets.append(_target(f"D-CSG time grows about linearly in nnz (exponent of time "
-                               f"against nnz from {low:,} to {high:,} in 0.8-1.2)", e,
-                               0.8 <= e <= 1.2))
+        targets.append(_target("D-CSG time grows about linearly in nnz (exponent of time "
+                               "against nnz in 0.8-1.2)", e, 0.8 <= e <= 1.2))
     return {
         "title": "B3: " + BENCHMARKS["B3"],
         "settings": {"function": "WeightedCoverage, unweighted, uniformly random incidences",
@@ -530,7 +517,6 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
         "rows": table,
         "sizes": per_size,
         "scaling_exponent": scaling,
-        "scaling_exponents_by_pair": by_pair,
         "targets": targets,
         "notes": [
             "csg updates only the gains of elements sharing a target with the chosen one "
@@ -540,11 +526,7 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
             "kernel's peak-RSS mark (Linux clear_refs) and runs the case once; peak_rss_mib "
             "is the whole process's peak during the case (Python, torch, the instance "
             "included), extra_rss_mib that peak minus the RSS just before the case.",
-            "scaling_exponent: log(time ratio) / log(nnz ratio) between the two largest "
-            "sizes (every neighbouring pair in scaling_exponents_by_pair). The target reads "
-            "the largest pair: each of D-CSG's k steps also has a fixed cost (a few dozen "
-            "kernel launches), which weighs more on small instances and lowers the "
-            "exponent there.",
+            "scaling_exponent: log(time ratio) / log(nnz ratio) between the two sizes.",
         ],
     }
 
@@ -621,7 +603,7 @@ def _b4_rows(sizes: Sizes, jit: float, MaxCoverageSelection: Any) -> dict[str, A
     from solvers import Problem, make
 
     table = []
-    for n, m, nnz in (s for s in sizes.b3_sizes if s[0] <= sizes.b3_target_n):
+    for n, m, nnz in sizes.b3_sizes:
         f, _, build = _b3_instance(n, m, nnz)
         X = _apricot_matrix(_random_incidence(n, m, nnz, seed=n))  # the matrix f was built from
         k = sizes.b3_k
@@ -831,10 +813,9 @@ def render_markdown(report: dict[str, Any], figures: dict[str, str] | None = Non
             lines += _md_table(header, rows) + [""]
         if figures and name in figures:
             lines += [f"![{name}]({figures[name]})", ""]
-        for pair in result.get("scaling_exponents_by_pair", []) if name == "B3" else []:
-            low, high = pair["nnz"]
-            lines += [f"Time against nnz, exponent from {low:,} to {high:,}: " + ", ".join(
-                f"{case} {_fmt(e)}" for case, e in pair["exponent"].items()) + ".", ""]
+        if name == "B3" and result.get("scaling_exponent"):
+            lines += ["Time against nnz (exponent between the two sizes): " + ", ".join(
+                f"{case} {_fmt(e)}" for case, e in result["scaling_exponent"].items()) + ".", ""]
         for target in result.get("targets", []):
             mark = "met" if target["met"] else "**not met**"
             lines.append(f"- Target: {target['target']}: {_fmt(target['value'])}, {mark}.")

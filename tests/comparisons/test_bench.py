@@ -66,11 +66,6 @@ def check_report(report: dict, names: list[str]) -> None:
         assert measured, "no case had its peak memory measured"
         assert all(r["peak_rss_mib"] > 0 and r["extra_rss_mib"] >= 0 for r in measured)
         assert set(b3["scaling_exponent"]) == set(bench.B3_CASES)
-        sizes = b3["settings"]["sizes"]
-        assert len(b3["scaling_exponents_by_pair"]) == len(sizes) - 1
-        assert b3["scaling_exponent"] == b3["scaling_exponents_by_pair"][-1]["exponent"]
-        target_n = str(bench.TINY.b3_target_n if sizes[0][0] < 1000 else bench.FULL.b3_target_n)
-        assert all(f"n = {target_n}" in t["target"] for t in b3["targets"][:3])
     if "B4" in names and "skipped" not in report["benchmarks"]["B4"]:
         for r in report["benchmarks"]["B4"]["rows"]:
             assert r["identical_naive"], "greedy and apricot's naive greedy differ"
