@@ -583,8 +583,10 @@ class WeightedCoverage(_TargetProducts):
 
         two sparse products and no per-entry work. At ``x_i = 1`` the leave-one-out product
         is the product of the other factors, non-zero only where ``i`` is the target's one
-        zero factor: ``-(A (dP * Pnz * [zeros_u = 1]))_i``. Dividing by ``1 - x_i`` loses no
-        accuracy: every ``P_u`` with ``u in T_i`` carries the factor ``1 - x_i``.
+        zero factor: ``-(A (dP * Pnz * [zeros_u = 1]))_i``, ``zeros_u`` the number of zero
+        factors of target ``u`` and ``Pnz`` the product of its other factors. Dividing by
+        ``1 - x_i`` loses no accuracy: every ``P_u`` with ``u in T_i`` carries the factor
+        ``1 - x_i``.
         """
         xt = self._transposed(x)
         weights = self._covered_weights(x).unsqueeze(-1)
@@ -595,16 +597,30 @@ class WeightedCoverage(_TargetProducts):
         incidence = self._incidence()
         gains = self._untransposed(incidence.apply(weights * miss), x.shape)
         alone = None
-        # A zero factor (x_i = 1) makes its product zero: checking the m' products is
-        # cheaper than the entries (an underflow to 0 only takes the exact path needlessly).
-        if miss.numel() and bool((miss == 0).any()):
-            zero = [(k, b, t == 0) for k, b, t in factors]
-            count = self._per_target(xt, [(k, b, z.sum(1)) for k, b, z in zero], 0)
-            nonzero = self._per_target(
-                xt, [(k, b, torch.where(z, torch.ones_like(t), t).prod(1))
-                     for (k, b, z), (_, _, t) in zip(zero, factors, strict=True)], 1.0)
-            alone = nonzero * (count == 1)
-            del zero
+        # Zero factors are the elements at x_i = 1 exactly: an (n, B) test. Their targets
+        # (read from the by-element table) get a count of zeros, and on the targets with
+        # exactly one zero the product of the other factors is computed from their own
+        # entries: the cost is that of the elements at 1, not of every incidence.
+        at_one = rest_padded[:-1] == 0
+        if bool(at_one.any()):
+            rows = xt.shape[1]
+            alone = torch.zeros_like(miss)
+            by_e, by_t = self._compressed(x)
+            covered = self._cast("covered", self._segments.covered, x, floating=False)
+            element, column = torch.nonzero(at_one, as_tuple=True)
+            entries, owner = _expand(by_e.start[element], by_e.count[element])
+            cell = torch.searchsorted(covered, by_e.index[entries]) * rows + column[owner]
+            count = torch.zeros(miss.numel(), dtype=x.dtype, device=x.device).index_add_(
+                0, cell, torch.ones_like(cell, dtype=x.dtype))
+            single = cell[count[cell] == 1]  # (target, column) cells with one zero factor
+            if single.numel():
+                position, column = single // rows, single % rows
+                target = covered[position]
+                entries, owner = _expand(by_t.start[target], by_t.count[target])
+                element = by_t.index[entries]
+                safe = torch.where(rest_padded == 0, torch.ones_like(rest_padded), rest_padded)
+                values = safe.reshape(-1)[element * rows + column[owner]]
+                alone[position, column] = _segment(values, "prod", by_t.count[target])
         del factors
         rest = rest_padded[:-1]  # (n, B)
         rows = xt.shape[1]

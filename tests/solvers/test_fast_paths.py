@@ -204,6 +204,22 @@ def test_gains_vjp_matches_autograd_including_exact_ones():
     assert not relax.FacilityLocation.has_closed_form_vjp
 
 
+@pytest.mark.parametrize("rows", [1, 7, 40])  # the sparse-product path, and the trees
+def test_weighted_coverage_vjp_with_many_exact_ones(rows):
+    rng = np.random.default_rng(33 + rows)
+    f = relax.WeightedCoverage(rng.random((30, 80)) < 0.15, rng.uniform(0.5, 2.0, 80))
+    x0 = torch.from_numpy(rng.random((rows, 30)))
+    x0[rng.random((rows, 30)) < 0.2] = 1.0  # targets with zero, one and several zero factors
+    gains, vjp = f.gains_vjp(x0)
+    x = x0.clone().requires_grad_()
+    ref = f.gains(x)
+    torch.testing.assert_close(gains, ref.detach(), rtol=1e-12, atol=1e-12)
+    v = torch.from_numpy(rng.standard_normal(ref.shape))
+    (want,) = torch.autograd.grad(ref, x, v)
+    torch.testing.assert_close(vjp(v), want, rtol=1e-9, atol=1e-9)
+    assert (rows < f.tree_rows) == (rows < 16)
+
+
 def test_gains_vjp_float32_near_one():
     rng = np.random.default_rng(29)
     f = relax.WeightedCoverage(rng.random((8, 20)) < 0.4)
