@@ -550,6 +550,9 @@ class WeightedCoverage(_TargetProducts):
     _unit_coeffs = True
     # Batch rows from which gains_vjp uses the shared leave-one-out trees (measured).
     tree_rows = 16
+    # Up to this many (rows x padded entries), exact zero factors are handled for all
+    # targets at once; above, from the elements at 1 only (measured: bench B1 and B3).
+    local_zero_entries = 1 << 16
 
     def __init__(self, incidence: object, weights: object = None,
                  num_targets: int | None = None) -> None:
@@ -597,30 +600,20 @@ class WeightedCoverage(_TargetProducts):
         incidence = self._incidence()
         gains = self._untransposed(incidence.apply(weights * miss), x.shape)
         alone = None
-        # Zero factors are the elements at x_i = 1 exactly: an (n, B) test. Their targets
-        # (read from the by-element table) get a count of zeros, and on the targets with
-        # exactly one zero the product of the other factors is computed from their own
-        # entries: the cost is that of the elements at 1, not of every incidence.
+        # Zero factors are the elements at x_i = 1 exactly: an (n, B) test.
         at_one = rest_padded[:-1] == 0
         if bool(at_one.any()):
             rows = xt.shape[1]
-            alone = torch.zeros_like(miss)
-            by_e, by_t = self._compressed(x)
-            covered = self._cast("covered", self._segments.covered, x, floating=False)
-            element, column = torch.nonzero(at_one, as_tuple=True)
-            entries, owner = _expand(by_e.start[element], by_e.count[element])
-            cell = torch.searchsorted(covered, by_e.index[entries]) * rows + column[owner]
-            count = torch.zeros(miss.numel(), dtype=x.dtype, device=x.device).index_add_(
-                0, cell, torch.ones_like(cell, dtype=x.dtype))
-            single = cell[count[cell] == 1]  # (target, column) cells with one zero factor
-            if single.numel():
-                position, column = single // rows, single % rows
-                target = covered[position]
-                entries, owner = _expand(by_t.start[target], by_t.count[target])
-                element = by_t.index[entries]
-                safe = torch.where(rest_padded == 0, torch.ones_like(rest_padded), rest_padded)
-                values = safe.reshape(-1)[element * rows + column[owner]]
-                alone[position, column] = _segment(values, "prod", by_t.count[target])
+            safe = torch.where(rest_padded == 0, torch.ones_like(rest_padded), rest_padded)
+            if rows * self._segments.padded_size() <= self.local_zero_entries:
+                # Small: every target at once, in a few kernels (launches dominate here).
+                count = incidence.transposed.apply(at_one.to(x.dtype))
+                nonzero = self._per_target(
+                    xt, [(k, b, self._bucket_factors(xt, k, b, safe).prod(1))
+                         for k, b, _ in factors], 1.0)
+                alone = nonzero * (count == 1)
+            else:
+                alone = self._alone_products(x, at_one, safe, miss)
         del factors
         rest = rest_padded[:-1]  # (n, B)
         rows = xt.shape[1]
@@ -637,6 +630,32 @@ class WeightedCoverage(_TargetProducts):
             return self._untransposed(grad, x.shape)
 
         return gains, vjp
+
+    def _alone_products(self, x: torch.Tensor, at_one: torch.Tensor, safe: torch.Tensor,
+                        miss: torch.Tensor) -> torch.Tensor:
+        """``Pnz_u [zeros_u = 1]`` (see :meth:`_gains_vjp_sparse`) from the elements at 1.
+
+        Their targets (the by-element table) get a count of zeros, and on the targets with
+        exactly one zero the product of the other factors is taken over their own
+        entries: the cost is that of the elements at 1, not of every incidence.
+        """
+        rows = at_one.shape[1]
+        alone = torch.zeros_like(miss)
+        by_e, by_t = self._compressed(x)
+        covered = self._cast("covered", self._segments.covered, x, floating=False)
+        element, column = torch.nonzero(at_one, as_tuple=True)
+        entries, owner = _expand(by_e.start[element], by_e.count[element])
+        cell = torch.searchsorted(covered, by_e.index[entries]) * rows + column[owner]
+        count = torch.zeros(miss.numel(), dtype=x.dtype, device=x.device).index_add_(
+            0, cell, torch.ones_like(cell, dtype=x.dtype))
+        single = cell[count[cell] == 1]  # (target, column) cells with one zero factor
+        if single.numel():
+            position, column = single // rows, single % rows
+            target = covered[position]
+            entries, owner = _expand(by_t.start[target], by_t.count[target])
+            values = safe.reshape(-1)[by_t.index[entries] * rows + column[owner]]
+            alone[position, column] = _segment(values, "prod", by_t.count[target])
+        return alone
 
     def lp_relaxation(self, x: Any) -> tuple[Any, list[Any]]:
         """``sum_u a_u min(1, sum_i A_iu x_i)``: concave, exact at 0/1 points."""
