@@ -498,7 +498,8 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
                  and r["case"] == "dcsg forward + backward"), None)
     targets.append(_target(f"n = {last['n']} at batch 1 under 2 GiB peak (D-CSG forward + "
                            f"backward, whole process)", peak, peak is not None and peak < 2048))
-    scaling = {}
+    scaling: dict[str, float] = {}
+    affine: dict[str, dict[str, float]] = {}
     if len(per_size) >= 2:
         a, b = per_size[0], per_size[-1]
         for case in B3_CASES:
@@ -507,6 +508,14 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
         e = scaling["dcsg forward + backward"]
         targets.append(_target("D-CSG time grows about linearly in nnz (exponent of time "
                                "against nnz in 0.8-1.2)", e, 0.8 <= e <= 1.2))
+        # The line through both sizes, t = fixed + per_incidence * nnz: an exponent below 1
+        # with a positive fixed part is sub-linear growth (a per-solve cost independent of
+        # nnz), above 1 super-linear.
+        for case in B3_CASES:
+            ta, tb = a["seconds"][case], b["seconds"][case]
+            slope = (tb - ta) / (b["nnz"] - a["nnz"])
+            affine[case] = {"fixed_seconds": ta - slope * a["nnz"],
+                            "per_incidence_ns": 1e9 * slope}
     return {
         "title": "B3: " + BENCHMARKS["B3"],
         "settings": {"function": "WeightedCoverage, unweighted, uniformly random incidences",
@@ -517,6 +526,7 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
         "rows": table,
         "sizes": per_size,
         "scaling_exponent": scaling,
+        "affine_fit": affine,
         "targets": targets,
         "notes": [
             "csg updates only the gains of elements sharing a target with the chosen one "
@@ -526,7 +536,9 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
             "kernel's peak-RSS mark (Linux clear_refs) and runs the case once; peak_rss_mib "
             "is the whole process's peak during the case (Python, torch, the instance "
             "included), extra_rss_mib that peak minus the RSS just before the case.",
-            "scaling_exponent: log(time ratio) / log(nnz ratio) between the two sizes.",
+            "scaling_exponent: log(time ratio) / log(nnz ratio) between the two sizes; "
+            "affine_fit: the line through both sizes, fixed seconds per solve plus "
+            "nanoseconds per incidence (a large fixed part makes the exponent sub-linear).",
         ],
     }
 
@@ -816,6 +828,12 @@ def render_markdown(report: dict[str, Any], figures: dict[str, str] | None = Non
         if name == "B3" and result.get("scaling_exponent"):
             lines += ["Time against nnz (exponent between the two sizes): " + ", ".join(
                 f"{case} {_fmt(e)}" for case, e in result["scaling_exponent"].items()) + ".", ""]
+        if name == "B3" and result.get("affine_fit"):
+            lines += ["Time as a line through both sizes (fixed s per solve + ns per "
+                      "incidence): " + ", ".join(
+                          f"{case} {_fmt(fit['fixed_seconds'])} s + "
+                          f"{_fmt(fit['per_incidence_ns'])} ns"
+                          for case, fit in result["affine_fit"].items()) + ".", ""]
         for target in result.get("targets", []):
             mark = "met" if target["met"] else "**not met**"
             lines.append(f"- Target: {target['target']}: {_fmt(target['value'])}, {mark}.")
