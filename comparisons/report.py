@@ -300,15 +300,21 @@ def _b2_figure(result: dict[str, Any], out: Path) -> str:
     for ax, function in zip(axes[0], functions, strict=True):
         rows = [r for r in result["rows"] if r["function"] == function]
         names = [r["solver"] for r in rows]
-        forward = np.array([r["forward_ms_per_instance"] for r in rows])
-        backward = np.array([r["backward_ms_per_instance"] or 0.0 for r in rows])
-        ax.barh(names, forward, label="forward", color="tab:blue")
-        ax.barh(names, backward, left=forward, label="backward", color="tab:orange")
+        y = np.arange(len(rows))
+        forward = [r["forward_ms_per_instance"] for r in rows]
+        backward = [r["backward_ms_per_instance"] for r in rows]
+        ax.barh(y - 0.2, forward, height=0.4, label="forward", color="tab:blue")
+        ax.barh(y[[b is not None for b in backward]] + 0.2,
+                [b for b in backward if b is not None], height=0.4, label="backward",
+                color="tab:orange")
+        ax.set_yticks(y, names)
         ax.set_xscale("log")
+        shown = [v for v in forward + backward if v]
+        ax.set_xlim(min(shown) / 3, max(shown) * 3)
         ax.invert_yaxis()
         ax.set_xlabel("ms per instance (log scale)")
         ax.set_title(f"B2, {function}")
-        ax.legend(loc="lower right", fontsize=8)
+        ax.legend(loc="upper right", fontsize=8)
     _save(plt, fig, out, "performance_b2.png")
     return "figures/performance_b2.png"
 
@@ -320,6 +326,13 @@ def _b3_figure(result: dict[str, Any], out: Path) -> str:
     for case in cases:
         rows = sorted((r for r in result["rows"] if r["case"] == case), key=lambda r: r["nnz"])
         ax.plot([r["nnz"] for r in rows], [r["seconds"] for r in rows], marker="o", label=case)
+    fb = sorted((r for r in result["rows"] if r["case"] == "dcsg forward + backward"),
+                key=lambda r: r["nnz"])
+    if len(fb) >= 2:  # a line of slope 1 through the first D-CSG point: linear growth
+        first, last = fb[0], fb[-1]
+        ax.plot([first["nnz"], last["nnz"]],
+                [first["seconds"], first["seconds"] * last["nnz"] / first["nnz"]],
+                color="gray", linestyle=":", label="linear in nnz (reference)")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("incidences (nnz)")
