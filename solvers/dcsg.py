@@ -129,7 +129,7 @@ def _step_in_place(gains: torch.Tensor, s: torch.Tensor, penalty: torch.Tensor, 
     logits[..., -1:].zero_()
     if noise is not None:
         logits.add_(noise)
-    p = torch.softmax(logits.mul_(1 / tau), dim=-1)
+    p = torch.softmax(logits.div_(tau), dim=-1)
     q = p
     if hard:
         q = torch.zeros_like(p).scatter_(-1, p.argmax(-1, keepdim=True), 1.0)
@@ -201,7 +201,7 @@ def _backward_block(problem: Problem, w: torch.Tensor, grad: torch.Tensor,
         pn = p[..., :-1]
         dq = gs * rest
         # dz = p (dq - <p, dq>) / tau, the softmax's backward (the stop logit is constant)
-        dz = torch.sub(dq, torch.linalg.vecdot(pn, dq).unsqueeze(-1)).mul_(pn).mul_(1 / tau)
+        dz = torch.sub(dq, torch.linalg.vecdot(pn, dq).unsqueeze(-1)).mul_(pn).div_(tau)
         # gs' = gs (1 - q) + vjp_gains(dz) + 2 lam w dz
         gs_next = vjp(dz).addcmul_(penalty, dz).add_(gs).addcmul_(gs, q[..., :-1], value=-1)
         gw.addcmul_(dz, rest, value=-lam2)
