@@ -168,9 +168,11 @@ def compare_cmd(config: str | None, run_dir: Path | None, executor: str | None,
 @click.option("--n-train", type=int, default=200, show_default=True, help="E2 samples")
 @click.option("--epochs", type=int, default=300, show_default=True, help="E2 DOL epochs")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seeds", type=click.IntRange(min=1), default=5, show_default=True,
+              help="E2: repetitions (seeds seed, seed + 1, ...); the report shows the spread")
 @click.option("--no-report", is_flag=True)
 def experiment_cmd(which: str, run_dir: Path | None, instances: int, tau: float | None,
-                   n_train: int, epochs: int, seed: int, no_report: bool) -> None:
+                   n_train: int, epochs: int, seed: int, seeds: int, no_report: bool) -> None:
     """The seed's E1 (D-CSG vs CSG vs NG) or E2 (the qualitative example)."""
     from comparisons.experiments import e1_algorithms, e2_qualitative
     from comparisons.report import write_report
@@ -186,11 +188,13 @@ def experiment_cmd(which: str, run_dir: Path | None, instances: int, tau: float 
         except (TypeError, ValueError) as err:
             raise click.UsageError(str(err)) from None
     else:
-        params = {"n_train": n_train, "epochs": epochs, "seed": seed,
+        params = {"n_train": n_train, "epochs": epochs, "seed": seed, "seeds": seeds,
                   "tau": 0.1 if tau is None else tau}
+        records = []
         try:
-            records = e2_qualitative(n_train=n_train, epochs=epochs, seed=seed,
-                                     tau=params["tau"])
+            for s in range(seed, seed + seeds):
+                records += e2_qualitative(n_train=n_train, epochs=epochs, seed=s,
+                                          tau=params["tau"])
         except (TypeError, ValueError) as err:
             raise click.UsageError(str(err)) from None
     params["wall_seconds"] = round(time.perf_counter() - start, 1)
@@ -198,8 +202,8 @@ def experiment_cmd(which: str, run_dir: Path | None, instances: int, tau: float 
     with ResultStore(run_dir / "results.sqlite") as store:
         store.write_records(which.upper(), records)
     for r in records if which == "e2" else []:
-        click.echo(f"{r['model']:8s} boundary exact rule {r['boundary_exact']:.3f}  "
-                   f"CSG rule {r['boundary_csg']:.3f}")
+        click.echo(f"seed {r['seed']}  {r['model']:8s} boundary exact rule "
+                   f"{r['boundary_exact']:.3f}  CSG rule {r['boundary_csg']:.3f}")
     if which == "e1":
         import numpy as np
 

@@ -158,7 +158,7 @@ def e2_qualitative(n_train: int = 200, noise: float = 0.25, z_max: float = 8.0,
     truth = e2_ground_truth(grid[:, 0])
     exact, csg = make("exact", problem), make("csg", problem)
     records: list[Record] = [{
-        "experiment": "E2", "model": "optimal", "boundary_exact": E2_BOUNDARY,
+        "experiment": "E2", "model": "optimal", "seed": seed, "boundary_exact": E2_BOUNDARY,
         "boundary_csg": E2_BOUNDARY + 2 * math.log(0.5), "regret_exact": 0.0,
         "regret_csg": float(
             (problem.value(exact(truth), truth) - problem.value(csg(truth), truth)).mean()),
@@ -168,7 +168,7 @@ def e2_qualitative(n_train: int = 200, noise: float = 0.25, z_max: float = 8.0,
         with torch.no_grad():
             pred = model(grid)
         records.append({
-            "experiment": "E2", "model": name,
+            "experiment": "E2", "model": name, "seed": seed,
             "boundary_exact": _boundary(model.weight.detach(), model.bias.detach(), 1.0),
             "boundary_csg": _boundary(model.weight.detach(), model.bias.detach(), 0.5),
             "regret_exact": float((best - problem.value(exact(pred), truth)).mean()),

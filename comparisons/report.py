@@ -248,7 +248,9 @@ def _e2(records: list[dict[str, Any]], out: Path, footer: str) -> Path:
     from comparisons.experiments import e2_ground_truth
 
     plt = _plt()
-    by = {r["model"]: r for r in records}
+    seeds = sorted({r.get("seed", 0) for r in records})
+    first = seeds[0]
+    by = {r["model"]: r for r in records if r.get("seed", 0) == first}
     z = torch.linspace(0, 8, 400, dtype=torch.float64)
     truth = e2_ground_truth(z)
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), sharey=True)
@@ -276,6 +278,25 @@ def _e2(records: list[dict[str, Any]], out: Path, footer: str) -> Path:
     rows = [[name, f"{by[name]['boundary_exact']:.3f}", f"{by[name]['boundary_csg']:.3f}",
              f"{by[name]['regret_exact']:.4f}", f"{by[name]['regret_csg']:.4f}"]
             for name in ("optimal", "mse", "dol")]
+    spread = ""
+    if len(seeds) > 1:
+        spread_rows = []
+        for name in ("mse", "dol"):
+            runs = sorted((r for r in records if r["model"] == name),
+                          key=lambda r: r.get("seed", 0))
+            for key, label, digits in (("boundary_exact", "boundary, exact rule", 3),
+                                       ("regret_exact", "regret, exact rule", 4)):
+                values = [r[key] for r in runs]
+                mean, std = _mean_std(values)
+                spread_rows.append([name, label, _fmt(mean, std, digits),
+                                    ", ".join(f"{v:.{digits}f}" for v in values)])
+        spread = (f"\n## Across {len(seeds)} seeds\n\nThe same experiment with seeds "
+                  f"{seeds[0]} to {seeds[-1]} (training noise, batches and D-CSG's Gumbel "
+                  f"noise): mean ± std, then every seed. DOL's training is sensitive to "
+                  f"its seed (and to rounding: changing the last bit of one operation moves "
+                  f"a seed's boundary), so a single seed is an anecdote; the figure above "
+                  f"is seed {first}.\n\n" +
+                  _table(["model", "quantity", "mean ± std", "per seed"], spread_rows))
     page = out / "e2_qualitative.md"
     page.write_text(
         "# E2: the qualitative example\n\n"
@@ -286,9 +307,9 @@ def _e2(records: list[dict[str, Any]], out: Path, footer: str) -> Path:
         "costs in its scores: after picking s3 it compares 12 - 2 w1 with 13 - 2 w2, so "
         "its own rule switches where w2 - w1 = 0.5. Each model's boundary is reported "
         "under both rules; regrets are mean g(exact(w)) - g(rule(w_hat)) on a grid of z "
-        "in [0, 8].\n\n![boundaries](figures/e2_boundaries.png)\n\n" +
+        f"in [0, 8]. Seed {first}:\n\n![boundaries](figures/e2_boundaries.png)\n\n" +
         _table(["model", "boundary, exact rule", "boundary, CSG rule",
-                "regret, exact rule", "regret, CSG rule"], rows) + "\n" + footer)
+                "regret, exact rule", "regret, CSG rule"], rows) + spread + "\n" + footer)
     return page
 
 

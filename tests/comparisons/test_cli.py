@@ -226,11 +226,14 @@ def test_experiments_e1_e2_and_their_report(tmp_path: Path) -> None:
     run = tmp_path / "exp"
     e1 = diffsub("experiment", "e1", "--instances", "3", "--run-dir", str(run))
     assert e1.returncode == 0, e1.stderr
-    e2 = diffsub("experiment", "e2", "--n-train", "40", "--epochs", "3", "--run-dir", str(run))
+    e2 = diffsub("experiment", "e2", "--n-train", "40", "--epochs", "3", "--seeds", "2",
+                 "--run-dir", str(run))
     assert e2.returncode == 0, e2.stderr
-    assert "boundary exact rule" in e2.stdout
+    assert "boundary exact rule" in e2.stdout and "seed 1  dol" in e2.stdout
     for page in ("e1_algorithms.md", "e2_qualitative.md"):
         text = (run / "report" / page).read_text()
         assert "| " in text and "git commit" in text
     assert (run / "report" / "figures" / "e2_boundaries.png").exists()
     assert (run / "report" / "figures" / "e1_ratios.png").exists()
+    e2_page = (run / "report" / "e2_qualitative.md").read_text()
+    assert "## Across 2 seeds" in e2_page and "Seed 0:" in e2_page
