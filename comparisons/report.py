@@ -9,6 +9,7 @@ writes, for whatever the run holds:
 * ``e1_algorithms.md``: the D-CSG/CSG and NG/CSG ratio distributions and runtime ratio;
 * ``e2_qualitative.md``: the decision boundaries and the seed's Fig. 4-like figure;
 * ``results.csv``: every cell row;
+* ``manifests/NAME.json``: the run's manifest (``e3_RUN``, ``e1`` or ``e2``);
 * ``performance.md`` (from a ``diffsub bench`` folder, which holds ``bench.json``): the
   benchmark tables and targets, with figures of B2's per-instance times and B3's scaling,
   and ``bench.json`` copied beside it;
@@ -290,7 +291,7 @@ def _e2(records: list[dict[str, Any]], out: Path, footer: str) -> Path:
                 mean, std = _mean_std(values)
                 spread_rows.append([name, label, _fmt(mean, std, digits),
                                     ", ".join(f"{v:.{digits}f}" for v in values)])
-        spread = (f"\n## Across {len(seeds)} seeds\n\nThe same experiment with seeds "
+        spread = (f"\n\n## Across {len(seeds)} seeds\n\nThe same experiment with seeds "
                   f"{seeds[0]} to {seeds[-1]} (training noise, batches and D-CSG's Gumbel "
                   f"noise): mean ± std, then every seed. DOL's training is sensitive to "
                   f"its seed (and to rounding: changing the last bit of one operation moves "
@@ -399,12 +400,21 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> list
         rows = store.rows()
         ok = [r for r in rows if r["status"] == "ok"]
         footer = _footer(run_dir, rows)
+        names = []
         if ok:
             pages.append(_e3(ok, out, footer))
             pages.append(_runtime(ok, out, footer))
             store.export_csv(out / "results.csv")
+            names.append(f"e3_{run_dir.name}")
         if "E1" in store.experiments():
             pages.append(_e1(store.records("E1"), out, _footer(run_dir, [], "E1")))
+            names.append("e1")
         if "E2" in store.experiments():
             pages.append(_e2(store.records("E2"), out, _footer(run_dir, [], "E2")))
+            names.append("e2")
+    manifest = run_dir / "manifest.json"
+    if manifest.exists() and names:  # the pages' provenance, kept beside them
+        (out / "manifests").mkdir(exist_ok=True)
+        for name in names:
+            (out / "manifests" / f"{name}.json").write_text(manifest.read_text())
     return pages

@@ -237,3 +237,5 @@ def test_experiments_e1_e2_and_their_report(tmp_path: Path) -> None:
     assert (run / "report" / "figures" / "e1_ratios.png").exists()
     e2_page = (run / "report" / "e2_qualitative.md").read_text()
     assert "## Across 2 seeds" in e2_page and "Seed 0:" in e2_page
+    manifest = json.loads((run / "report" / "manifests" / "e2.json").read_text())
+    assert manifest["experiments"]["E2"]["seeds"] == 2
