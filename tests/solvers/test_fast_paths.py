@@ -185,6 +185,19 @@ def _vjp_cases(rng: np.random.Generator) -> list[relax.SetFunction]:
             relax.TabularFunction(table)]
 
 
+def _check_gains_vjp(f: relax.SetFunction, x0: torch.Tensor, rng: np.random.Generator
+                     ) -> None:
+    """``gains_vjp`` against ``gains`` and its autograd derivative at ``x0``."""
+    gains, vjp = f.gains_vjp(x0)
+    x = x0.clone().requires_grad_()
+    ref = f.gains(x)
+    torch.testing.assert_close(gains, ref.detach(), rtol=1e-12, atol=1e-12)
+    v = torch.from_numpy(rng.standard_normal(ref.shape))
+    (want,) = torch.autograd.grad(ref, x, v)
+    torch.testing.assert_close(vjp(v), want, rtol=1e-9, atol=1e-9)
+    assert not gains.requires_grad
+
+
 def test_gains_vjp_matches_autograd_including_exact_ones():
     rng = np.random.default_rng(28)
     for f in _vjp_cases(rng):
@@ -192,14 +205,7 @@ def test_gains_vjp_matches_autograd_including_exact_ones():
                    torch.zeros(f.n, dtype=F64)):
             if isinstance(f, relax.WeightedCoverage) and x0.dim() == 2 and x0.shape[0] == 3:
                 x0[0, :4] = 1.0  # several exact ones in a target: zero factors
-            gains, vjp = f.gains_vjp(x0)
-            x = x0.clone().requires_grad_()
-            ref = f.gains(x)
-            torch.testing.assert_close(gains, ref.detach(), rtol=1e-12, atol=1e-12)
-            v = torch.from_numpy(rng.standard_normal(ref.shape))
-            (want,) = torch.autograd.grad(ref, x, v)
-            torch.testing.assert_close(vjp(v), want, rtol=1e-9, atol=1e-9)
-            assert not gains.requires_grad
+            _check_gains_vjp(f, x0, rng)
     assert relax.WeightedCoverage.has_closed_form_vjp
     assert not relax.FacilityLocation.has_closed_form_vjp
 
@@ -213,13 +219,7 @@ def test_weighted_coverage_vjp_with_many_exact_ones(rows, local, monkeypatch):
         monkeypatch.setattr(f, "local_zero_entries", 0)
     x0 = torch.from_numpy(rng.random((rows, 30)))
     x0[rng.random((rows, 30)) < 0.2] = 1.0  # targets with zero, one and several zero factors
-    gains, vjp = f.gains_vjp(x0)
-    x = x0.clone().requires_grad_()
-    ref = f.gains(x)
-    torch.testing.assert_close(gains, ref.detach(), rtol=1e-12, atol=1e-12)
-    v = torch.from_numpy(rng.standard_normal(ref.shape))
-    (want,) = torch.autograd.grad(ref, x, v)
-    torch.testing.assert_close(vjp(v), want, rtol=1e-9, atol=1e-9)
+    _check_gains_vjp(f, x0, rng)
     assert (rows < f.tree_rows) == (rows < 16)
 
 
