@@ -19,7 +19,11 @@ The forward runs without an autograd graph and the backward goes through the ``k
 steps by hand (``_UnrolledDCSG``), with ``f.gains_vjp`` for the gains' derivative
 (closed form for coverage): recording every step's few dozen small ops costs more than
 the steps themselves on small problems. :func:`unroll` is the recorded reference, used
-for Monte Carlo gains (fresh samples per call) and for double backward.
+for Monte Carlo gains (fresh samples per call) and for double backward. Rows are
+independent, so a large batch runs in blocks of ``f.block_rows`` rows (cache-sized on
+CPU), and subnormal floats are flushed to zero while D-CSG runs
+(:mod:`relax.denormals`): tiny softmax probabilities otherwise slow every operation on
+them by tens of times (measured in ``diffsub bench``, B2).
 
 Reference: the seed, Section "Differentiable-Cost-Scaled Greedy (D-CSG) Algorithm";
 Jang, Gu, Poole, "Categorical reparameterization with Gumbel-softmax", ICLR 2017.
