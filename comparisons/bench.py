@@ -505,17 +505,15 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
         for case in B3_CASES:
             ta, tb = a["seconds"][case], b["seconds"][case]
             scaling[case] = math.log(tb / ta) / math.log(b["nnz"] / a["nnz"])
-        e = scaling["dcsg forward + backward"]
-        targets.append(_target("D-CSG time grows about linearly in nnz (exponent of time "
-                               "against nnz in 0.8-1.2)", e, 0.8 <= e <= 1.2))
-        # The line through both sizes, t = fixed + per_incidence * nnz: an exponent below 1
-        # with a positive fixed part is sub-linear growth (a per-solve cost independent of
-        # nnz), above 1 super-linear.
-        for case in B3_CASES:
-            ta, tb = a["seconds"][case], b["seconds"][case]
+            # The line through both sizes, t = fixed + per_incidence * nnz: an exponent
+            # below 1 with a positive fixed part is sub-linear growth (a per-solve cost
+            # independent of nnz), above 1 super-linear.
             slope = (tb - ta) / (b["nnz"] - a["nnz"])
             affine[case] = {"fixed_seconds": ta - slope * a["nnz"],
                             "per_incidence_ns": 1e9 * slope}
+        e = scaling["dcsg forward + backward"]
+        targets.append(_target("D-CSG time grows about linearly in nnz (exponent of time "
+                               "against nnz in 0.8-1.2)", e, 0.8 <= e <= 1.2))
     return {
         "title": "B3: " + BENCHMARKS["B3"],
         "settings": {"function": "WeightedCoverage, unweighted, uniformly random incidences",

@@ -287,12 +287,12 @@ class _TargetProducts(SetFunction):
             return joined.to(device=xt.device, dtype=dtype)
         # The trees take their factors pair-exchanged (gathered through ``siblings``): the
         # first level's exchange then costs nothing.
-        swap = swap_index(sum(len(e) for e in elements))
+        entries = cast(elements, torch.int64)
+        swap = swap_index(entries.numel(), xt.device)
         tables = _ProductTables(
-            elements=cast(elements, torch.int64),
-            siblings=cast(elements, torch.int64)[swap.to(xt.device)],
-            neg_coeffs=None if self._unit_coeffs else
-            -cast(coeffs, xt.dtype)[swap.to(xt.device)].unsqueeze(-1),
+            elements=entries,
+            siblings=entries[swap],
+            neg_coeffs=None if self._unit_coeffs else -cast(coeffs, xt.dtype)[swap].unsqueeze(-1),
             scale=cast(scale, xt.dtype).unsqueeze(-1),
             layout=GroupLayout.of(blocks),
             constant=constant.to(device=xt.device, dtype=xt.dtype).unsqueeze(-1)
@@ -601,10 +601,11 @@ class WeightedCoverage(_TargetProducts):
         gains = self._untransposed(incidence.apply(weights * miss), x.shape)
         alone = None
         # Zero factors are the elements at x_i = 1 exactly: an (n, B) test.
-        at_one = rest_padded[:-1] == 0
+        zero = rest_padded == 0  # the padding row is 1, never 0
+        at_one = zero[:-1]
         if bool(at_one.any()):
             rows = xt.shape[1]
-            safe = torch.where(rest_padded == 0, torch.ones_like(rest_padded), rest_padded)
+            safe = torch.where(zero, torch.ones_like(rest_padded), rest_padded)
             if rows * self._segments.padded_size() <= self.local_zero_entries:
                 # Small: every target at once, in a few kernels (launches dominate here).
                 count = incidence.transposed.apply(at_one.to(x.dtype))

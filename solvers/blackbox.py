@@ -37,6 +37,7 @@ from typing import Any
 import torch
 from torch.autograd.function import once_differentiable
 
+from relax.validation import check_real
 from solvers.base import Solver
 from solvers.discrete import greedy_select
 from solvers.problem import Problem
@@ -90,8 +91,7 @@ class BlackboxCSG(Solver):
 
         def validate(self) -> None:
             """``kappa`` must be a finite number > 0."""
-            if not (0 < self.kappa < float("inf")):
-                raise ValueError(f"kappa: must be a finite number > 0, got {self.kappa}")
+            check_real(self.kappa, "kappa", minimum=0.0, strict=True)
 
     def _solve(self, w: torch.Tensor) -> torch.Tensor:
         return _BlackboxCSG.apply(w, self.problem, self.options.kappa)

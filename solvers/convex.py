@@ -67,7 +67,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import re
 import warnings
 from collections import Counter
@@ -80,6 +79,7 @@ import scipy.sparse as sp
 import torch
 
 from relax.base import NotSupportedError
+from relax.validation import check_real
 from solvers.base import Solver, SolverError
 from solvers.problem import Problem
 from solvers.registry import register
@@ -134,12 +134,10 @@ class ConvexOptions:
 
     def validate(self) -> None:
         """Finite ``gamma >= 0``; positive finite ``eps`` and ``feas_tol``; counts >= 1."""
-        if not (math.isfinite(self.gamma) and self.gamma >= 0):
-            raise ValueError(f"gamma: must be a finite number >= 0, got {self.gamma}")
+        check_real(self.gamma, "gamma", minimum=0.0)
         for name in ("eps", "feas_tol"):
-            value = getattr(self, name)
-            if value is not None and not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name}: must be a finite number > 0, got {value}")
+            if getattr(self, name) is not None:
+                check_real(getattr(self, name), name, minimum=0.0, strict=True)
         if self.max_iters is not None and self.max_iters < 1:
             raise ValueError(f"max_iters: must be >= 1, got {self.max_iters}")
         if self.n_jobs < 1:

@@ -37,6 +37,7 @@ from typing import Any
 import torch
 
 from relax.denormals import flush_denormals
+from relax.validation import check_real
 from solvers.base import Solver
 from solvers.problem import Problem
 from solvers.registry import register
@@ -78,8 +79,7 @@ class DifferentiableCSG(Solver):
 
         def validate(self) -> None:
             """``tau`` must be a finite positive number."""
-            if not (self.tau > 0 and self.tau < float("inf")):
-                raise ValueError(f"tau: must be a finite number > 0, got {self.tau}")
+            check_real(self.tau, "tau", minimum=0.0, strict=True)
 
     def _use_noise(self) -> bool:
         return self.training if self.options.noise is None else self.options.noise

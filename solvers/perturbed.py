@@ -64,6 +64,7 @@ from typing import Any, Literal
 import torch
 from torch.autograd.function import once_differentiable
 
+from relax.validation import check_real
 from solvers.base import Solver
 from solvers.dcsg import gumbel_noise
 from solvers.discrete import greedy_select
@@ -180,8 +181,7 @@ class PerturbedCSG(Solver):
             if self.antithetic and self.samples % 2:
                 raise ValueError(f"samples: must be even with antithetic=True (pairs), "
                                  f"got {self.samples}")
-            if not (0 < self.sigma < float("inf")):
-                raise ValueError(f"sigma: must be a finite number > 0, got {self.sigma}")
+            check_real(self.sigma, "sigma", minimum=0.0, strict=True)
 
     def noise(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(Z, grad nu(Z))``, each ``(samples, *like.shape)``, from the solver's generator."""

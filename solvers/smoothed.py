@@ -38,6 +38,7 @@ import math
 
 import torch
 
+from relax.validation import check_real
 from solvers.base import Solver
 from solvers.dcsg import gumbel_noise
 from solvers.perturbed import center_samples, monte_carlo_output
@@ -75,8 +76,7 @@ class SmoothedGreedy(Solver):
             """``samples >= 1``, ``epsilon`` finite and > 0."""
             if self.samples < 1:
                 raise ValueError(f"samples: must be an int >= 1, got {self.samples}")
-            if not (0 < self.epsilon < float("inf")):
-                raise ValueError(f"epsilon: must be a finite number > 0, got {self.epsilon}")
+            check_real(self.epsilon, "epsilon", minimum=0.0, strict=True)
 
     def sample(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(y, score)``, each ``(samples, *w.shape)``: selections and ``d log p / d w``."""
