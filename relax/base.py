@@ -122,9 +122,10 @@ class SetFunction(ABC):
     def block_rows(self, like: torch.Tensor) -> int | None:
         """How many batch rows a solver should evaluate at once on ``like``'s device.
 
-        A hint for solvers that make many evaluations of one batch (D-CSG): on CPU a
-        block whose per-entry temporaries fit the core's cache runs several times faster
-        per row than one big batch. ``None``: no preference (the whole batch).
+        A hint for solvers that make many evaluations of one batch (D-CSG): on CPU, very
+        large batches run faster per row in blocks (their temporaries stay smaller), while
+        small blocks pay kernel launches per row. ``None``: no preference (the whole
+        batch).
         """
         return None
 

@@ -365,8 +365,11 @@ class _TargetProducts(SetFunction):
         return gains, vjp
 
     def block_rows(self, like: torch.Tensor) -> int | None:
-        """On CPU, enough rows for about ``block_entries`` padded entries per block (the
-        per-entry temporaries of :meth:`_gains_vjp` then stay in a core's L2 cache)."""
+        """On CPU, enough rows for about ``block_entries`` padded entries per block.
+
+        Measured with D-CSG on the B2 instance (2,320 padded entries per row): blocks of
+        2^16 to 2^19 entries were slower than one batch of 256 rows (launch costs), and
+        at 1,024 rows blocks of 2^20 entries beat one batch by about 15%."""
         if like.device.type != "cpu":
             return None
         return max(1, self.block_entries // max(1, self._segments.padded_size()))

@@ -20,8 +20,8 @@ steps by hand (``_UnrolledDCSG``), with ``f.gains_vjp`` for the gains' derivativ
 (closed form for coverage): recording every step's few dozen small ops costs more than
 the steps themselves on small problems. :func:`unroll` is the recorded reference, used
 for Monte Carlo gains (fresh samples per call) and for double backward. Rows are
-independent, so a large batch runs in blocks of ``f.block_rows`` rows (cache-sized on
-CPU), and subnormal floats are flushed to zero while D-CSG runs
+independent, so a large batch runs in blocks of ``f.block_rows`` rows (a size measured
+per function on CPU), and subnormal floats are flushed to zero while D-CSG runs
 (:mod:`relax.denormals`): tiny softmax probabilities otherwise slow every operation on
 them by tens of times (measured in ``diffsub bench``, B2).
 
@@ -159,8 +159,9 @@ def _forward(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
     needs: ``[(rows, tape)]``, ``rows`` a slice of the flattened batch (``None``: all).
 
     Rows are independent, so the batch runs in blocks of ``f.block_rows`` rows when the
-    function asks for it (cache-sized temporaries on CPU); the noise was drawn for the
-    whole batch beforehand, so the result does not depend on the blocking.
+    function asks for it (on CPU: smaller temporaries for very large batches); the noise
+    was drawn for the whole batch beforehand, so the result does not depend on the
+    blocking.
     """
     n = w.shape[-1]
     flat = w.reshape(-1, n)
