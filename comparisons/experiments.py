@@ -27,7 +27,7 @@ from comparisons.models import make_model
 from comparisons.scenarios import make_scenario
 from comparisons.training import predict, train
 from relax import TabularFunction
-from solvers import Problem, make, options_of
+from solvers import Problem, make
 
 __all__ = ["E2_BOUNDARY", "e1_algorithms", "e2_ground_truth", "e2_qualitative", "e3_cell",
            "setting"]
@@ -206,12 +206,9 @@ def e3_cell(*, n_train: int, model: str = "nn1", loss: str = "mse", solver: str 
     data = make_dataset(cost_map, n_train, n_val=n_val, n_test=n_test, seed=seed)
     net = make_model(model, d, n, seed=seed,
                      output_scale=data.train.w.mean(0) if scale_output else None)
-    opts = dict(solver_options or {})
-    if loss == "dol" and solver is not None and "seed" not in opts and any(
-            name == "seed" for name, _, _ in options_of(solver)):
-        opts["seed"] = seed  # the solver's noise follows the cell's seed: reproducible rows
+    # train() seeds the solver's noise from the cell's seed: reproducible rows.
     history = train(net, data, problem, loss=loss, solver=solver if loss == "dol" else None,
-                    solver_options=opts if loss == "dol" else None, epochs=epochs,
+                    solver_options=solver_options if loss == "dol" else None, epochs=epochs,
                     batch_size=batch_size, lr=lr, seed=seed, mse_weight=mse_weight)
     report = regret(problem, data.test.w, predict(net, data.test.z))
     return {

@@ -28,7 +28,7 @@ from torch import nn
 from comparisons.data import Dataset
 from comparisons.metrics import regret
 from relax.validation import check_positive_int, check_real
-from solvers import Problem, Solver, make
+from solvers import Problem, Solver, make, options_of
 
 __all__ = ["History", "TrainingDivergedError", "predict", "train"]
 
@@ -87,7 +87,8 @@ def train(model: nn.Module, data: Dataset, problem: Problem, loss: str = "mse",
         problem: the decision problem costs are fed to.
         loss: ``"mse"`` (two-stage) or ``"dol"`` (decision-oriented).
         solver: for DOL, a registered differentiable solver name or a built solver.
-        epochs, batch_size, lr: Adam schedule; ``seed`` fixes the batch order.
+        epochs, batch_size, lr: Adam schedule; ``seed`` fixes the batch order, and the
+            noise of a solver given by name unless ``solver_options`` sets its ``seed``.
         mse_weight: weight of an MSE term added to the DOL loss.
         solver_options: options for ``make(solver, problem, ...)`` when ``solver`` is a name.
         on_epoch: called after every epoch with ``(epoch, history)`` (progress bars).
@@ -102,8 +103,13 @@ def train(model: nn.Module, data: Dataset, problem: Problem, loss: str = "mse",
     if loss == "dol":
         if solver is None:
             raise ValueError("solver: DOL training needs a differentiable solver, e.g. 'dcsg'")
-        layer = make(solver, problem, **(solver_options or {})) if isinstance(solver, str) \
-            else solver
+        if isinstance(solver, str):
+            opts = dict(solver_options or {})
+            if "seed" not in opts and any(name == "seed" for name, _, _ in options_of(solver)):
+                opts["seed"] = seed  # the solver's noise follows the run's seed: reproducible
+            layer = make(solver, problem, **opts)
+        else:
+            layer = solver
         if not isinstance(layer, Solver):
             raise TypeError(f"solver: expected a solver name or Solver, "
                             f"got {type(solver).__name__}")
