@@ -49,6 +49,9 @@ __all__ = ["CoverageGreedyState", "ProbabilisticCoverage", "WeightedCoverage"]
 # log(1 - p) is -inf at p = 1; the exponential-cone relaxation uses this floor instead,
 # which changes f at 0/1 points by at most a_u * 1e-12 per target.
 _LOG_MISS_FLOOR = math.log(1e-12)
+# Stands for log 0 in log-space products: exp of any sum holding it is 0 in every float
+# dtype (float64 underflows below -745), and it stays finite, so 0 * it is 0.
+_LOG_ZERO = -1e4
 
 
 def _leave_one_out(factors: torch.Tensor) -> torch.Tensor:
@@ -382,6 +385,18 @@ class _TargetProducts(SetFunction):
         return GreedyState(self, like)
 
 
+def _log_space_products(incidence_t: Any, factors: torch.Tensor) -> torch.Tensor:
+    """``prod_{i covers u} factors_i`` for every covered target ``u``: ``(m', B)``, as
+    ``exp(A^T log factors)`` for the 0/1 incidence ``A``, one sparse product instead of a
+    gather per entry (measured: 2.6x faster at 10^6 incidences, batch 1; within 1e-6
+    relative of the product in float32). Zero factors give ``log 0``, floored so that
+    ``exp`` of any sum holding one is exactly 0 (a dense product would turn ``-inf * 0``
+    into NaN), as is the product's.
+    """
+    logs = torch.log(factors).clamp_(min=_LOG_ZERO)
+    return incidence_t.apply(logs).exp_()
+
+
 def _gather_into(t: torch.Tensor, index: torch.Tensor, name: str) -> torch.Tensor:
     """``t[index]`` for a ``(rows, B)`` block, written into the scratch buffer ``name``."""
     out = scratch(name, (index.shape[0], t.shape[1]), t)
@@ -553,9 +568,11 @@ class WeightedCoverage(_TargetProducts):
     _unit_coeffs = True
     # Batch rows from which gains_vjp uses the shared leave-one-out trees (measured).
     tree_rows = 16
-    # Up to this many (rows x padded entries), exact zero factors are handled for all
-    # targets at once; above, from the elements at 1 only (measured: bench B1 and B3).
-    local_zero_entries = 1 << 16
+    # Up to this many (rows x incidences), exact zero factors are handled for all targets
+    # at once, in two sparse products; above, from the elements at 1 only. Measured with
+    # 25 elements at 1, batch 1: all-targets 2.9x faster at 10^4 incidences, equal at 10^6,
+    # 1.25x slower at 5.5 10^6.
+    local_zero_entries = 1 << 20
 
     def __init__(self, incidence: object, weights: object = None,
                  num_targets: int | None = None) -> None:
@@ -597,29 +614,22 @@ class WeightedCoverage(_TargetProducts):
         xt = self._transposed(x)
         weights = self._covered_weights(x).unsqueeze(-1)
         rest_padded = torch.rsub(xt, 1)
-        factors = [(key, bucket, self._bucket_factors(xt, key, bucket, rest_padded))
-                   for key, bucket in self._buckets(xt)]
-        miss = self._per_target(xt, [(k, b, t.prod(1)) for k, b, t in factors], 1.0)
+        rest = rest_padded[:-1]  # (n, B)
         incidence = self._incidence()
+        miss = _log_space_products(incidence.transposed, rest)
         gains = self._untransposed(incidence.apply(weights * miss), x.shape)
         alone = None
         # Zero factors are the elements at x_i = 1 exactly: an (n, B) test.
         zero = rest_padded == 0  # the padding row is 1, never 0
         at_one = zero[:-1]
         if bool(at_one.any()):
-            rows = xt.shape[1]
             safe = torch.where(zero, torch.ones_like(rest_padded), rest_padded)
-            if rows * self._segments.padded_size() <= self.local_zero_entries:
-                # Small: every target at once, in a few kernels (launches dominate here).
+            if xt.shape[1] * self.nnz <= self.local_zero_entries:
+                # Small: every target at once, in two sparse products (launches dominate).
                 count = incidence.transposed.apply(at_one.to(x.dtype))
-                nonzero = self._per_target(
-                    xt, [(k, b, self._bucket_factors(xt, k, b, safe).prod(1))
-                         for k, b, _ in factors], 1.0)
-                alone = nonzero * (count == 1)
+                alone = _log_space_products(incidence.transposed, safe[:-1]) * (count == 1)
             else:
                 alone = self._alone_products(x, at_one, safe, miss)
-        del factors
-        rest = rest_padded[:-1]  # (n, B)
         rows = xt.shape[1]
 
         def vjp(v: torch.Tensor) -> torch.Tensor:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 import torch
 
 import relax
@@ -391,3 +392,21 @@ def test_merged_and_fine_buckets_agree():
         torch.testing.assert_close(g_many[:1], g_one, rtol=1e-12, atol=1e-12)
         v = torch.ones_like(x)
         torch.testing.assert_close(vjp_many(v)[:1], vjp_one(v[:1]), rtol=1e-10, atol=1e-10)
+
+
+def test_weighted_coverage_sparse_path_float32_accuracy_at_scale():
+    # The batch-1 path forms P_u = exp(A^T log(1 - x)) through CSR products (not the
+    # dense fallback of small matrices): float32 stays within 1e-5 of float64.
+    rng = np.random.default_rng(41)
+    n, m = 600, 3000
+    f = relax.WeightedCoverage(sp.random(n, m, density=0.01, random_state=41) != 0,
+                               rng.uniform(0.5, 2.0, m))
+    x64 = torch.from_numpy(rng.uniform(0.0, 0.9, (1, n)))
+    x64[0, :10] = 1.0
+    v64 = torch.from_numpy(rng.standard_normal((1, n)))
+    want_gains, want_vjp = f.gains_vjp(x64)
+    gains, vjp = f.gains_vjp(x64.float())
+    assert not torch.isnan(gains).any()
+    torch.testing.assert_close(gains.double(), want_gains, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(vjp(v64.float()).double(), want_vjp(v64), rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(want_gains, f.gains(x64), rtol=1e-12, atol=1e-12)
