@@ -568,11 +568,11 @@ class WeightedCoverage(_TargetProducts):
     _unit_coeffs = True
     # Batch rows from which gains_vjp uses the shared leave-one-out trees (measured).
     tree_rows = 16
-    # Up to this many (rows x incidences), exact zero factors are handled for all targets
-    # at once, in two sparse products; above, from the elements at 1 only. Measured with
-    # 25 elements at 1, batch 1: all-targets 2.9x faster at 10^4 incidences, equal at 10^6,
-    # 1.25x slower at 5.5 10^6.
-    local_zero_entries = 1 << 20
+    # Above this many (rows x incidences), exact zero factors are counted from the entries
+    # of the elements at 1; below, for all targets at once by two more sparse products.
+    # Measured (batch 1, 1 or 25 elements at 1): the products 1.5-1.9x faster at 10^4
+    # incidences, 1.0-1.6x at 10^5, 1.4-1.5x slower at 10^6.
+    local_zero_entries = 1 << 18
 
     def __init__(self, incidence: object, weights: object = None,
                  num_targets: int | None = None) -> None:
@@ -604,72 +604,78 @@ class WeightedCoverage(_TargetProducts):
             d gains / dx_i (v) = -sum_{u in T_i} dP_u prod_{l != i, l covers u} (1 - x_l)
                                = -(A (dP * P))_i / (1 - x_i)      for x_i < 1,
 
-        two sparse products and no per-entry work. At ``x_i = 1`` the leave-one-out product
-        is the product of the other factors, non-zero only where ``i`` is the target's one
-        zero factor: ``-(A (dP * Pnz * [zeros_u = 1]))_i``, ``zeros_u`` the number of zero
-        factors of target ``u`` and ``Pnz`` the product of its other factors. Dividing by
-        ``1 - x_i`` loses no accuracy: every ``P_u`` with ``u in T_i`` carries the factor
-        ``1 - x_i``.
+        two sparse products and no per-entry work; the forward's ``P`` is
+        ``exp(A^T log(1 - x))``, one more. Dividing by ``1 - x_i`` loses no accuracy:
+        every ``P_u`` with ``u in T_i`` carries the factor ``1 - x_i``.
+
+        Exact zero factors are the elements at ``x_i = 1``, few (D-CSG's saturated
+        choices): with ``Q_u`` the product of ``u``'s non-zero factors and ``z_u`` its
+        number of zero factors, ``P_u = Q_u [z_u = 0]`` and, at ``x_i = 1``, the
+        leave-one-out product is ``Q_u [z_u = 1]``. ``Q`` replaces ``P`` in the one
+        product over every target; ``z`` and the derivative at those elements are read
+        from their own entries (above ``local_zero_entries``) or by two more sparse
+        products (below, where launches cost more than the products).
         """
         xt = self._transposed(x)
-        weights = self._covered_weights(x).unsqueeze(-1)
-        rest_padded = torch.rsub(xt, 1)
-        rest = rest_padded[:-1]  # (n, B)
-        incidence = self._incidence()
-        miss = _log_space_products(incidence.transposed, rest)
-        gains = self._untransposed(incidence.apply(weights * miss), x.shape)
-        alone = None
-        # Zero factors are the elements at x_i = 1 exactly: an (n, B) test.
-        zero = rest_padded == 0  # the padding row is 1, never 0
-        at_one = zero[:-1]
-        if bool(at_one.any()):
-            safe = torch.where(zero, torch.ones_like(rest_padded), rest_padded)
-            if xt.shape[1] * self.nnz <= self.local_zero_entries:
-                # Small: every target at once, in two sparse products (launches dominate).
-                count = incidence.transposed.apply(at_one.to(x.dtype))
-                alone = _log_space_products(incidence.transposed, safe[:-1]) * (count == 1)
-            else:
-                alone = self._alone_products(x, at_one, safe, miss)
         rows = xt.shape[1]
+        weights = self._covered_weights(x).unsqueeze(-1)
+        rest = torch.rsub(xt[:-1], 1)  # (n, B)
+        incidence = self._incidence()
+        at_one = rest == 0
+        ones = torch.nonzero(at_one)  # (elements at 1, 2): element, batch column
+        alone = cells = owner = None
+        local = rows * self.nnz > self.local_zero_entries
+        if ones.shape[0] == 0:
+            miss = _log_space_products(incidence.transposed, rest)
+        else:
+            nonzero = _log_space_products(incidence.transposed, rest.masked_fill(at_one, 1.0))
+            if local:
+                cells, owner = self._target_cells(ones, rows, x)
+                zeros = torch.zeros(nonzero.numel(), dtype=x.dtype, device=x.device)
+                zeros = zeros.index_add_(0, cells, torch.ones_like(cells, dtype=x.dtype))
+                zeros = zeros.reshape(nonzero.shape)
+                alone = nonzero.reshape(-1)[cells].masked_fill_(
+                    zeros.reshape(-1)[cells] != 1, 0.0)
+            else:  # small: two more sparse products cost less than the index bookkeeping
+                zeros = incidence.transposed.apply(at_one.to(x.dtype))
+                alone = nonzero.masked_fill(zeros != 1, 0.0)
+            miss = nonzero.masked_fill_(zeros != 0, 0.0)
+        gains = self._untransposed(incidence.apply(weights * miss), x.shape)
+        divisor = rest if alone is None else rest.masked_fill(at_one, 1.0)
 
         def vjp(v: torch.Tensor) -> torch.Tensor:
             vt = v.to(x.dtype).reshape(rows, self._n).T
             dmiss = weights * incidence.transposed.apply(vt)  # dP_u
-            spread = incidence.apply(dmiss * miss)
+            # At x_i = 1 every target of i has P_u = 0: the quotient is 0 there.
+            grad = incidence.apply(dmiss * miss).div_(divisor).neg_()
             if alone is None:
-                return self._untransposed(-spread / rest, x.shape)
-            at_one = rest == 0
-            grad = torch.where(at_one, -incidence.apply(dmiss * alone),
-                               -spread / torch.where(at_one, torch.ones_like(rest), rest))
+                pass
+            elif local:
+                terms = dmiss.reshape(-1)[cells] * alone
+                at = torch.zeros(ones.shape[0], dtype=x.dtype, device=x.device)
+                grad[ones[:, 0], ones[:, 1]] = at.index_add_(0, owner, terms).neg_()
+            else:
+                grad = torch.where(at_one, incidence.apply(dmiss * alone).neg_(), grad)
             return self._untransposed(grad, x.shape)
 
         return gains, vjp
 
-    def _alone_products(self, x: torch.Tensor, at_one: torch.Tensor, safe: torch.Tensor,
-                        miss: torch.Tensor) -> torch.Tensor:
-        """``Pnz_u [zeros_u = 1]`` (see :meth:`_gains_vjp_sparse`) from the elements at 1.
-
-        Their targets (the by-element table) get a count of zeros, and on the targets with
-        exactly one zero the product of the other factors is taken over their own
-        entries: the cost is that of the elements at 1, not of every incidence.
-        """
-        rows = at_one.shape[1]
-        alone = torch.zeros_like(miss)
-        by_e, by_t = self._compressed(x)
-        covered = self._cast("covered", self._segments.covered, x, floating=False)
-        element, column = torch.nonzero(at_one, as_tuple=True)
-        entries, owner = _expand(by_e.start[element], by_e.count[element])
-        cell = torch.searchsorted(covered, by_e.index[entries]) * rows + column[owner]
-        count = torch.zeros(miss.numel(), dtype=x.dtype, device=x.device).index_add_(
-            0, cell, torch.ones_like(cell, dtype=x.dtype))
-        single = cell[count[cell] == 1]  # (target, column) cells with one zero factor
-        if single.numel():
-            position, column = single // rows, single % rows
-            target = covered[position]
-            entries, owner = _expand(by_t.start[target], by_t.count[target])
-            values = safe.reshape(-1)[by_t.index[entries] * rows + column[owner]]
-            alone[position, column] = _segment(values, "prod", by_t.count[target])
-        return alone
+    def _target_cells(self, pairs: torch.Tensor, rows: int, like: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The entries of the (element, batch column) ``pairs``: their cells
+        ``target position * rows + column`` in a ``(m', rows)`` block, and the pair each
+        entry belongs to."""
+        key = ("element targets", like.device)
+        table = self._cast_cache.get(key)
+        if table is None:
+            by_e, _ = self._compressed(like)
+            covered = self._cast("covered", self._segments.covered, like, floating=False)
+            table = (by_e.start, by_e.count, torch.searchsorted(covered, by_e.index))
+            self._cast_cache[key] = table
+        start, count, position = table
+        element, column = pairs[:, 0], pairs[:, 1]
+        entries, owner = _expand(start[element], count[element])
+        return position[entries] * rows + column[owner], owner
 
     def lp_relaxation(self, x: Any) -> tuple[Any, list[Any]]:
         """``sum_u a_u min(1, sum_i A_iu x_i)``: concave, exact at 0/1 points."""
