@@ -111,7 +111,7 @@ class _TargetProducts(SetFunction):
         self._entries = (elements, targets, coeffs)
         self._segments = Segments(elements, targets, coeffs, n, m)
         self._weights = torch.from_numpy(weights)
-        self._lazy: dict[str, torch.Tensor] = {}
+        self._lazy: dict[str, Any] = {}
 
     @property
     def nnz(self) -> int:
@@ -590,6 +590,13 @@ class WeightedCoverage(_TargetProducts):
     def _incidence(self) -> Any:
         return self._segments.incidence(coeffs=False)
 
+    def _weighted_incidence(self) -> Any:
+        """``A diag(a)``: the incidence with each target's weight in its entries."""
+        if "weighted_incidence" not in self._lazy:
+            self._lazy["weighted_incidence"] = self._segments.incidence(
+                coeffs=False, weights=self._weights.numpy())
+        return self._lazy["weighted_incidence"]
+
     def _gains_vjp(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
         # Few batch rows: two sparse products per derivative (below) beat the per-entry
         # trees of the shared path, which pay off on wide batches (bench B1-B3).
@@ -616,11 +623,10 @@ class WeightedCoverage(_TargetProducts):
         from their own entries (above ``local_zero_entries``) or by two more sparse
         products (below, where launches cost more than the products).
         """
-        xt = self._transposed(x)
-        rows = xt.shape[1]
-        weights = self._covered_weights(x).unsqueeze(-1)
-        rest = torch.rsub(xt[:-1], 1)  # (n, B)
+        rows = math.prod(x.shape[:-1])
+        rest = torch.rsub(x.reshape(rows, self._n).T, 1)  # (n, B)
         incidence = self._incidence()
+        weighted = self._weighted_incidence()
         at_one = rest == 0
         ones = torch.nonzero(at_one)  # (elements at 1, 2): element, batch column
         alone = cells = owner = None
@@ -640,12 +646,12 @@ class WeightedCoverage(_TargetProducts):
                 zeros = incidence.transposed.apply(at_one.to(x.dtype))
                 alone = nonzero.masked_fill(zeros != 1, 0.0)
             miss = nonzero.masked_fill_(zeros != 0, 0.0)
-        gains = self._untransposed(incidence.apply(weights * miss), x.shape)
+        gains = self._untransposed(weighted.apply(miss), x.shape)
         divisor = rest if alone is None else rest.masked_fill(at_one, 1.0)
 
         def vjp(v: torch.Tensor) -> torch.Tensor:
             vt = v.to(x.dtype).reshape(rows, self._n).T
-            dmiss = weights * incidence.transposed.apply(vt)  # dP_u
+            dmiss = weighted.transposed.apply(vt)  # dP_u = a_u (A^T v)_u
             # At x_i = 1 every target of i has P_u = 0: the quotient is 0 there.
             grad = incidence.apply(dmiss * miss).div_(divisor).neg_()
             if alone is None:

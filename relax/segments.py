@@ -187,13 +187,11 @@ class SparseOperator:
 class _SparseMatmul(torch.autograd.Function):
     """``M @ x`` for a constant sparse ``M``; the backward is ``M^T @ grad`` (same op)."""
 
+    # forward takes ctx: a setup_context forward costs an inspect.signature per call.
     @staticmethod
-    def forward(op: SparseOperator, x: torch.Tensor) -> torch.Tensor:
+    def forward(ctx: Any, op: SparseOperator, x: torch.Tensor) -> torch.Tensor:
+        ctx.op = op
         return op.apply(x)
-
-    @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: torch.Tensor) -> None:
-        ctx.op = inputs[0]
 
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[None, torch.Tensor]:
@@ -320,13 +318,18 @@ class Segments:
         """Where ``targets`` (all covered) sit in ``covered``."""
         return torch.searchsorted(self.covered, targets)
 
-    def incidence(self, coeffs: bool = True) -> SparseOperator:
+    def incidence(self, coeffs: bool = True, weights: np.ndarray | None = None
+                  ) -> SparseOperator:
         """``(n, m')`` element-by-covered-target matrix (columns as in ``covered``): the
-        coefficients, or ones when ``coeffs`` is False."""
-        key = f"incidence{int(coeffs)}"
+        coefficients, or ones when ``coeffs`` is False, times ``weights[u]`` (indexed by
+        target, ``(m,)``) when given: ``A diag(a)``, one product instead of two."""
+        scaled = weights is not None and not np.all(weights == 1)
+        key = f"incidence{int(coeffs)}{'w' if scaled else ''}"
         if key not in self._lazy:
             e, t, c = self._sorted
             values = c if coeffs else np.ones_like(c)
+            if scaled:
+                values = values * weights[t]
             column = np.searchsorted(self.covered.numpy(), t)
             self._lazy[key] = SparseOperator(e, column, values, (self.n, len(self.covered)))
         return self._lazy[key]

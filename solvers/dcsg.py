@@ -94,8 +94,7 @@ class DifferentiableCSG(Solver):
         if not (w.requires_grad and torch.is_grad_enabled()):
             with torch.no_grad(), flush_denormals():
                 return _forward(self.problem, w, self.options.tau, self.options.hard, noise)[0]
-        return _UnrolledDCSG.apply(w, self.problem, self.options.tau, self.options.hard, noise,
-                                   [])
+        return _UnrolledDCSG.apply(w, self.problem, self.options.tau, self.options.hard, noise)
 
     def _noise(self, w: torch.Tensor) -> list[torch.Tensor]:
         """Gumbel noise for each step's logits ``(..., n + 1)``, drawn up front."""
@@ -230,20 +229,16 @@ class _UnrolledDCSG(torch.autograd.Function):
     :func:`unroll` with the same noise, so higher derivatives stay exact.
     """
 
+    # forward takes ctx (no setup_context): torch binds a setup_context forward's
+    # arguments through inspect.signature on every call, 18 us measured (B1 is ~800 us).
     @staticmethod
-    def forward(w: torch.Tensor, problem: Problem, tau: float, hard: bool,
-                noise: list[torch.Tensor] | None, box: list[Any]) -> torch.Tensor:
+    def forward(ctx: Any, w: torch.Tensor, problem: Problem, tau: float, hard: bool,
+                noise: list[torch.Tensor] | None) -> torch.Tensor:
         with flush_denormals():
-            s, tape = _forward(problem, w, tau, hard, noise)
-        box.append(tape)  # handed to setup_context (forward has no ctx)
-        return s
-
-    @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: torch.Tensor) -> None:
-        w, problem, tau, hard, noise, box = inputs
+            s, ctx.tape = _forward(problem, w, tau, hard, noise)
         ctx.problem, ctx.tau, ctx.hard, ctx.noise = problem, tau, hard, noise
-        ctx.tape = box.pop()
         ctx.save_for_backward(w)
+        return s
 
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
@@ -253,7 +248,7 @@ class _UnrolledDCSG(torch.autograd.Function):
             with torch.enable_grad():
                 x = unroll(problem, w, tau, hard, noise)
                 (gw,) = torch.autograd.grad(x, w, grad, create_graph=True)
-            return gw, None, None, None, None, None
+            return gw, None, None, None, None
         with torch.no_grad(), flush_denormals():
             tapes = ctx.tape
             if tapes[0][0] is None:
@@ -264,4 +259,4 @@ class _UnrolledDCSG(torch.autograd.Function):
                 gw = torch.cat([_backward_block(problem, flat_w[part], flat_grad[part], tape,
                                                 tau) for part, tape in tapes]
                                ).reshape(w.shape)
-        return gw, None, None, None, None, None
+        return gw, None, None, None, None
