@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -359,7 +360,7 @@ def bench_b2(sizes: Sizes, echo: Echo) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------- B3
 B3_CASES = ("csg", "csg full re-evaluation", "csg lazy", "dcsg forward",
-            "dcsg forward + backward")
+            "dcsg forward + backward", "sparse products of dcsg alone")
 
 
 def _b3_solver(case: str, problem: Any) -> Any:
@@ -374,8 +375,59 @@ def _b3_solver(case: str, problem: Any) -> Any:
     return make("dcsg", problem, seed=0).eval()
 
 
+def _sparse_products_alone(problem: Any) -> Callable[[], dict[str, float]]:
+    """The ``4 k`` sparse products of D-CSG's batch-1 closed form, and nothing else: per
+    step ``A^T r`` and ``A diag(a) P`` forward, ``diag(a) A^T v`` and ``A y`` backward
+    (:meth:`relax.WeightedCoverage._gains_vjp_sparse`): the floor of that form with
+    torch's sparse kernels."""
+    f, k = problem.f, problem.budget
+    plain, weighted = f._incidence(), f._weighted_incidence()
+    column = torch.from_numpy(np.random.default_rng(9).random((f.n, 1))).to(DTYPE)
+
+    def run() -> dict[str, float]:
+        start = _clock()
+        for _ in range(k):
+            weighted.apply(plain.transposed.apply(column))
+        mid = _clock()
+        for _ in range(k):
+            plain.apply(weighted.transposed.apply(column))
+        return {"forward": mid - start, "backward": _clock() - mid}
+    return run
+
+
+def _dcsg_step_changes(problem: Any, w: torch.Tensor) -> dict[str, float]:
+    """How much of the instance each D-CSG step touches, averaged over its ``k`` steps:
+    the coordinates whose factor ``1 - s_i`` moves (the forward's change) and those with
+    a non-zero softmax probability (the support of the backward's cotangent), each with
+    the share of targets they cover. An update restricted to them (CSG's incremental
+    trick) could skip only the other targets."""
+    from relax.denormals import flush_denormals
+    from solvers.dcsg import _forward
+
+    with torch.no_grad(), flush_denormals():  # as D-CSG runs
+        last, tapes = _forward(problem, w, 0.1, False, None)
+    steps = tapes[0][1]
+    incidence_t = problem.f._incidence().transposed
+
+    def share(mask: torch.Tensor) -> float:
+        return float((incidence_t.apply(mask.to(DTYPE).unsqueeze(-1)) > 0).to(DTYPE).mean())
+
+    rests = [rest.reshape(-1) for rest, _, _, _ in steps]  # 1 - s before each step
+    rests.append(torch.rsub(last.reshape(-1), 1))
+    moved = [before != after for before, after in itertools.pairwise(rests)]
+    support = [p.reshape(-1)[:-1] > 0 for _, p, _, _ in steps]
+    return {"steps": len(steps),
+            "coordinates_changed_mean": statistics.fmean(float(m.sum()) for m in moved),
+            "coordinates_changed_max": max(float(m.sum()) for m in moved),
+            "targets_changed_mean_fraction": statistics.fmean(share(m) for m in moved),
+            "softmax_support_mean": statistics.fmean(float(m.sum()) for m in support),
+            "targets_in_support_mean_fraction": statistics.fmean(share(m) for m in support)}
+
+
 def _b3_case(case: str, problem: Any, w: torch.Tensor, probe: torch.Tensor
              ) -> Callable[[], dict[str, float]]:
+    if case == "sparse products of dcsg alone":
+        return _sparse_products_alone(problem)
     solver = _b3_solver(case, problem)
     if case == "dcsg forward + backward":
         return _timed_forward_backward(solver, w, probe)
@@ -483,14 +535,17 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
                 "memory_error": memory.get("error"),
             })
         per_size.append({"n": n, "m": m, "nnz": f.nnz, "build_seconds": build,
-                         "csg_selected": picked, "seconds": seconds})
+                         "csg_selected": picked, "seconds": seconds,
+                         "dcsg_step_changes": _dcsg_step_changes(problem, w)})
     targets = []
     last = per_size[-1]
     fb = last["seconds"]["dcsg forward + backward"]
     r_csg = _ratio(fb, last["seconds"]["csg"])
     r_full = _ratio(fb, last["seconds"]["csg full re-evaluation"])
+    floor = _ratio(last["seconds"]["sparse products of dcsg alone"], last["seconds"]["csg"])
     targets.append(_target(f"D-CSG forward + backward <= 5x CSG (n = {last['n']}, incremental "
-                           f"CSG)", r_csg, r_csg is not None and r_csg <= 5))
+                           f"CSG; D-CSG's sparse products alone: {_fmt(floor)}x)", r_csg,
+                           r_csg is not None and r_csg <= 5))
     targets.append(_target(f"D-CSG forward + backward <= 5x CSG (n = {last['n']}, CSG "
                            f"re-evaluating every gain)", r_full,
                            r_full is not None and r_full <= 5))
@@ -534,6 +589,12 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
             "kernel's peak-RSS mark (Linux clear_refs) and runs the case once; peak_rss_mib "
             "is the whole process's peak during the case (Python, torch, the instance "
             "included), extra_rss_mib that peak minus the RSS just before the case.",
+            "'sparse products of dcsg alone': the 4 k sparse matrix-vector products of "
+            "D-CSG's batch-1 closed form (2 per step forward, 2 backward) and nothing else, "
+            "the floor of that form; dcsg_step_changes: per D-CSG step, the coordinates "
+            "whose factor 1 - s_i changes, those with a non-zero softmax probability (the "
+            "backward's cotangent lives there) and the share of targets each covers: "
+            "what an update restricted to them would still have to touch.",
             "scaling_exponent: log(time ratio) / log(nnz ratio) between the two sizes; "
             "affine_fit: the line through both sizes, fixed seconds per solve plus "
             "nanoseconds per incidence (a large fixed part makes the exponent sub-linear).",
@@ -779,7 +840,14 @@ def _tables(name: str, result: dict[str, Any]) -> list[tuple[list[str], list[lis
                   "/ csg full", "peak RSS (MiB)", "extra RSS (MiB)"],
                  [[r["n"], r["nnz"], r["case"], r["seconds"], r["forward_seconds"],
                    r["backward_seconds"], r["ratio_to_csg"], r["ratio_to_full_csg"],
-                   r["peak_rss_mib"], r["extra_rss_mib"]] for r in rows])]
+                   r["peak_rss_mib"], r["extra_rss_mib"]] for r in rows]),
+                (["n", "nnz", "D-CSG steps", "coordinates changed per step (mean)",
+                  "(max)", "their targets (share)", "softmax support (mean)",
+                  "its targets (share)"],
+                 [[s["n"], s["nnz"], c["steps"], c["coordinates_changed_mean"],
+                   c["coordinates_changed_max"], c["targets_changed_mean_fraction"],
+                   c["softmax_support_mean"], c["targets_in_support_mean_fraction"]]
+                  for s in result.get("sizes", []) if (c := s.get("dcsg_step_changes"))])]
     if name == "B4":
         return [(["n", "nnz", "k", "greedy (s)", "build (s)", "apricot naive (s)",
                   "apricot lazy (s)", "speedup", "speedup incl. build", "same as naive",

@@ -8,7 +8,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 from comparisons import bench
 
@@ -66,6 +68,16 @@ def check_report(report: dict, names: list[str]) -> None:
         assert measured, "no case had its peak memory measured"
         assert all(r["peak_rss_mib"] > 0 and r["extra_rss_mib"] >= 0 for r in measured)
         assert set(b3["scaling_exponent"]) == set(bench.B3_CASES)
+        for size in b3["sizes"]:
+            changes = size["dcsg_step_changes"]
+            assert changes["steps"] == b3["settings"]["k"]
+            assert 0 < changes["coordinates_changed_mean"] <= changes["coordinates_changed_max"]
+            assert changes["coordinates_changed_max"] <= size["n"]
+            # every coordinate that moves had a non-zero probability
+            assert changes["coordinates_changed_mean"] <= changes["softmax_support_mean"]
+            assert 0 < changes["targets_changed_mean_fraction"] <= 1
+            assert (changes["targets_changed_mean_fraction"]
+                    <= changes["targets_in_support_mean_fraction"] <= 1)
     if "B4" in names and "skipped" not in report["benchmarks"]["B4"]:
         for r in report["benchmarks"]["B4"]["rows"]:
             assert r["identical_naive"], "greedy and apricot's naive greedy differ"
@@ -170,3 +182,27 @@ def test_markdown_renders_every_value_kind() -> None:
     assert "- Target: t: 2.5, met." in text
     assert "Skipped: apricot-select is not importable" in text
     assert "Git commit: unknown" in text
+
+
+def test_dcsg_step_changes_match_a_plain_loop() -> None:
+    from solvers import Problem
+    from solvers.dcsg import unroll
+
+    f, w, _ = bench._b3_instance(40, 120, 600)
+    problem = Problem(f, k=6, lam=1.0)
+    changes = bench._dcsg_step_changes(problem, w)
+    incidence = f.matrix().toarray() != 0  # (n, m)
+    covered = incidence.any(axis=0)
+    moved_counts, target_shares = [], []
+    previous = torch.zeros_like(w)
+    for step in range(1, problem.budget + 1):
+        with torch.no_grad():
+            s = unroll(Problem(f, k=step, lam=1.0), w, 0.1, False)
+        moved = ((1 - previous) != (1 - s)).numpy()
+        moved_counts.append(moved.sum())
+        target_shares.append(incidence[moved].any(axis=0)[covered].mean())
+        previous = s
+    assert changes["steps"] == problem.budget
+    assert changes["coordinates_changed_mean"] == pytest.approx(np.mean(moved_counts))
+    assert changes["coordinates_changed_max"] == max(moved_counts)
+    assert changes["targets_changed_mean_fraction"] == pytest.approx(np.mean(target_shares))
