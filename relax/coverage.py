@@ -654,13 +654,11 @@ class WeightedCoverage(_TargetProducts):
             dmiss = weighted.transposed.apply(vt)  # dP_u = a_u (A^T v)_u
             # At x_i = 1 every target of i has P_u = 0: the quotient is 0 there.
             grad = incidence.apply(dmiss * miss).div_(divisor).neg_()
-            if alone is None:
-                pass
-            elif local:
+            if alone is not None and local:
                 terms = dmiss.reshape(-1)[cells] * alone
                 at = torch.zeros(ones.shape[0], dtype=x.dtype, device=x.device)
                 grad[ones[:, 0], ones[:, 1]] = at.index_add_(0, owner, terms).neg_()
-            else:
+            elif alone is not None:
                 grad = torch.where(at_one, incidence.apply(dmiss * alone).neg_(), grad)
             return self._untransposed(grad, x.shape)
 
