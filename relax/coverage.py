@@ -20,6 +20,9 @@ Fast paths, all giving the same values as the formulas above (to rounding):
   per-target tables and a sparse ``(n, m')`` product, never a dense ``(batch, n, m)``;
 * ``gains_at`` reads only the targets of the requested elements and their entries;
 * ``gains_vjp`` differentiates ``gains`` in closed form (no autograd graph), for D-CSG;
+  for fewer than 16 batch rows weighted coverage needs no per-entry pass at all, only
+  sparse products of its incidence ``A``: ``P = exp(A^T log(1 - x))``, the gains
+  ``A diag(a) P``, four products per D-CSG step (exact ones counted apart);
 * ``greedy_state`` updates the discrete gains of growing sets where they change
   (:class:`CoverageGreedyState`), so a greedy step costs the chosen element's
   neighbourhood instead of ``O(nnz)``.
