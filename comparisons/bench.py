@@ -416,12 +416,64 @@ def _dcsg_step_changes(problem: Any, w: torch.Tensor) -> dict[str, float]:
     rests.append(torch.rsub(last.reshape(-1), 1))
     moved = [before != after for before, after in itertools.pairwise(rests)]
     support = [p.reshape(-1)[:-1] > 0 for _, p, _, _ in steps]
+    changed = statistics.fmean(share(m) for m in moved)
+    restricted, full = _restricted_update_seconds(problem.f, changed)
     return {"steps": len(steps),
             "coordinates_changed_mean": statistics.fmean(float(m.sum()) for m in moved),
             "coordinates_changed_max": max(float(m.sum()) for m in moved),
-            "targets_changed_mean_fraction": statistics.fmean(share(m) for m in moved),
+            "targets_changed_mean_fraction": changed,
             "softmax_support_mean": statistics.fmean(float(m.sum()) for m in support),
-            "targets_in_support_mean_fraction": statistics.fmean(share(m) for m in support)}
+            "targets_in_support_mean_fraction": statistics.fmean(share(m) for m in support),
+            "restricted_gains_update_seconds": restricted,
+            "full_gains_product_seconds": full}
+
+
+def _restricted_update_seconds(f: Any, share: float, repeats: int = 20
+                               ) -> tuple[float, float]:
+    """The gains update an incremental D-CSG step would make, ``gains += A diag(a) dP``
+    over only ``share`` of the targets (random ones: their entries expanded, then one
+    ``index_add_`` into the elements), against the whole product ``A diag(a) P`` (one
+    CSR product). The minimum over ``repeats`` of each, in seconds."""
+    from relax.segments import expand_ranges
+
+    _, by_target = f._compressed(torch.zeros(1, dtype=DTYPE))
+    covered = f._segments.covered
+    generator = torch.Generator().manual_seed(11)
+    count = max(1, round(share * len(covered)))
+    targets = covered[torch.randperm(len(covered), generator=generator)[:count].sort().values]
+    delta = torch.rand(count, generator=generator, dtype=DTYPE)
+    weighted = f._weighted_incidence()
+    column = torch.rand((len(covered), 1), generator=generator, dtype=DTYPE)
+
+    def restricted() -> None:
+        entries, owner = expand_ranges(by_target.start[targets], by_target.count[targets])
+        torch.zeros(f.n, dtype=DTYPE).index_add_(0, by_target.index[entries], delta[owner])
+
+    def best(fn: Callable[[], Any]) -> float:
+        fn()
+        times = []
+        for _ in range(repeats):
+            start = _clock()
+            fn()
+            times.append(_clock() - start)
+        return min(times)
+
+    return best(restricted), best(lambda: weighted.apply(column))
+
+
+def _profile(fn: Callable[[], Any], top: int = 8) -> list[dict[str, Any]]:
+    """The ``top`` operations of one run of ``fn`` by self CPU time (torch.profiler, whose
+    own overhead inflates the many small ops), with their share of the total."""
+    from torch.profiler import profile
+
+    fn()
+    with profile() as prof:
+        fn()
+    events = list(prof.key_averages())
+    total = sum(e.self_cpu_time_total for e in events) or 1.0
+    events.sort(key=lambda e: e.self_cpu_time_total, reverse=True)
+    return [{"op": e.key, "calls": e.count, "self_ms": e.self_cpu_time_total / 1e3,
+             "share": e.self_cpu_time_total / total} for e in events[:top]]
 
 
 def _b3_case(case: str, problem: Any, w: torch.Tensor, probe: torch.Tensor
@@ -506,6 +558,7 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
 
     table = []
     per_size = []
+    profile: list[dict[str, Any]] = []
     for n, m, nnz in sizes.b3_sizes:
         f, w, build = _b3_instance(n, m, nnz)
         problem = Problem(f, k=sizes.b3_k, lam=1.0)
@@ -537,6 +590,8 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
         per_size.append({"n": n, "m": m, "nnz": f.nnz, "build_seconds": build,
                          "csg_selected": picked, "seconds": seconds,
                          "dcsg_step_changes": _dcsg_step_changes(problem, w)})
+        if largest:
+            profile = _profile(cases["dcsg forward + backward"])
     targets = []
     last = per_size[-1]
     fb = last["seconds"]["dcsg forward + backward"]
@@ -580,6 +635,8 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
         "sizes": per_size,
         "scaling_exponent": scaling,
         "affine_fit": affine,
+        "dcsg_profile": {"n": per_size[-1]["n"], "case": "dcsg forward + backward",
+                         "top_ops": profile},
         "targets": targets,
         "notes": [
             "csg updates only the gains of elements sharing a target with the chosen one "
@@ -594,7 +651,13 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
             "the floor of that form; dcsg_step_changes: per D-CSG step, the coordinates "
             "whose factor 1 - s_i changes, those with a non-zero softmax probability (the "
             "backward's cotangent lives there) and the share of targets each covers: "
-            "what an update restricted to them would still have to touch.",
+            "what an update restricted to them would still have to touch. 'restricted "
+            "gains update': that share of random targets' entries added into the gains "
+            "(expand + index_add), against 'whole gains product', one CSR product over "
+            "every incidence; each the minimum of 20 runs.",
+            "The profile: torch.profiler over one D-CSG forward + backward at the largest "
+            "size, operations by self CPU time (the profiler's overhead inflates small "
+            "ops; _UnrolledDCSG's self time is the Python of its steps).",
             "scaling_exponent: log(time ratio) / log(nnz ratio) between the two sizes; "
             "affine_fit: the line through both sizes, fixed seconds per solve plus "
             "nanoseconds per incidence (a large fixed part makes the exponent sub-linear).",
@@ -836,18 +899,7 @@ def _tables(name: str, result: dict[str, Any]) -> list[tuple[list[str], list[lis
                   for r in rows if r["function"] == kind])
                 for kind in dict.fromkeys(r["function"] for r in rows)]
     if name == "B3":
-        return [(["n", "nnz", "case", "time (s)", "forward (s)", "backward (s)", "/ csg",
-                  "/ csg full", "peak RSS (MiB)", "extra RSS (MiB)"],
-                 [[r["n"], r["nnz"], r["case"], r["seconds"], r["forward_seconds"],
-                   r["backward_seconds"], r["ratio_to_csg"], r["ratio_to_full_csg"],
-                   r["peak_rss_mib"], r["extra_rss_mib"]] for r in rows]),
-                (["n", "nnz", "D-CSG steps", "coordinates changed per step (mean)",
-                  "(max)", "their targets (share)", "softmax support (mean)",
-                  "its targets (share)"],
-                 [[s["n"], s["nnz"], c["steps"], c["coordinates_changed_mean"],
-                   c["coordinates_changed_max"], c["targets_changed_mean_fraction"],
-                   c["softmax_support_mean"], c["targets_in_support_mean_fraction"]]
-                  for s in result.get("sizes", []) if (c := s.get("dcsg_step_changes"))])]
+        return _b3_tables(result)
     if name == "B4":
         return [(["n", "nnz", "k", "greedy (s)", "build (s)", "apricot naive (s)",
                   "apricot lazy (s)", "speedup", "speedup incl. build", "same as naive",
@@ -857,6 +909,36 @@ def _tables(name: str, result: dict[str, Any]) -> list[tuple[list[str], list[lis
                    r["speedup_vs_fastest_apricot"], r["speedup_including_build"],
                    r["identical_naive"], r["identical_lazy"]] for r in rows])]
     return []
+
+
+def _b3_tables(result: dict[str, Any]) -> list[tuple[list[str], list[list[Any]]]]:
+    """B3's times, its per-step D-CSG statistics and its profile (those present)."""
+    tables = [(["n", "nnz", "case", "time (s)", "forward (s)", "backward (s)", "/ csg",
+                "/ csg full", "peak RSS (MiB)", "extra RSS (MiB)"],
+               [[r["n"], r["nnz"], r["case"], r["seconds"], r["forward_seconds"],
+                 r["backward_seconds"], r["ratio_to_csg"], r["ratio_to_full_csg"],
+                 r["peak_rss_mib"], r["extra_rss_mib"]] for r in result.get("rows", [])])]
+    steps = []
+    for size in result.get("sizes", []):
+        c = size.get("dcsg_step_changes")
+        if c:
+            steps.append([size["n"], size["nnz"], c["steps"], c["coordinates_changed_mean"],
+                          c["coordinates_changed_max"], c["targets_changed_mean_fraction"],
+                          c["softmax_support_mean"], c["targets_in_support_mean_fraction"],
+                          _scaled(c.get("restricted_gains_update_seconds"), 1e3),
+                          _scaled(c.get("full_gains_product_seconds"), 1e3)])
+    if steps:
+        tables.append((["n", "nnz", "D-CSG steps", "coordinates changed per step (mean)",
+                        "(max)", "their targets (share)", "softmax support (mean)",
+                        "its targets (share)", "restricted gains update (ms)",
+                        "whole gains product (ms)"], steps))
+    profile = result.get("dcsg_profile")
+    if profile and profile.get("top_ops"):
+        tables.append(([f"op (D-CSG forward + backward, n = {profile['n']})", "calls",
+                        "self CPU (ms)", "share"],
+                       [[e["op"], e["calls"], e["self_ms"], e["share"]]
+                        for e in profile["top_ops"]]))
+    return tables
 
 
 def _scaled(value: float | None, factor: float) -> float | None:

@@ -78,6 +78,13 @@ def check_report(report: dict, names: list[str]) -> None:
             assert 0 < changes["targets_changed_mean_fraction"] <= 1
             assert (changes["targets_changed_mean_fraction"]
                     <= changes["targets_in_support_mean_fraction"] <= 1)
+            assert changes["restricted_gains_update_seconds"] > 0
+            assert changes["full_gains_product_seconds"] > 0
+        profile = b3["dcsg_profile"]
+        assert profile["n"] == b3["sizes"][-1]["n"] and profile["top_ops"]
+        shares = [op["share"] for op in profile["top_ops"]]
+        assert shares == sorted(shares, reverse=True) and 0 < sum(shares) <= 1 + 1e-9
+        assert any(op["op"] == "aten::addmv" for op in profile["top_ops"])
     if "B4" in names and "skipped" not in report["benchmarks"]["B4"]:
         for r in report["benchmarks"]["B4"]["rows"]:
             assert r["identical_naive"], "greedy and apricot's naive greedy differ"
