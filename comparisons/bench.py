@@ -378,7 +378,7 @@ def _b3_solver(case: str, problem: Any) -> Any:
 def _sparse_products_alone(problem: Any) -> Callable[[], dict[str, float]]:
     """The ``4 k`` sparse products of D-CSG's batch-1 closed form, and nothing else: per
     step ``A^T r`` and ``A diag(a) P`` forward, ``diag(a) A^T v`` and ``A y`` backward
-    (:meth:`relax.WeightedCoverage._gains_vjp_sparse`): the floor of that form with
+    (:meth:`relax.WeightedCoverage._gains_vjp`): the floor of that form with
     torch's sparse kernels."""
     f, k = problem.f, problem.budget
     plain, weighted = f._incidence(), f._weighted_incidence()

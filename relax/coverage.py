@@ -20,9 +20,9 @@ Fast paths, all giving the same values as the formulas above (to rounding):
   per-target tables and a sparse ``(n, m')`` product, never a dense ``(batch, n, m)``;
 * ``gains_at`` reads only the targets of the requested elements and their entries;
 * ``gains_vjp`` differentiates ``gains`` in closed form (no autograd graph), for D-CSG;
-  for fewer than 16 batch rows weighted coverage needs no per-entry pass at all, only
-  sparse products of its incidence ``A``: ``P = exp(A^T log(1 - x))``, the gains
-  ``A diag(a) P``, four products per D-CSG step (exact ones counted apart);
+  weighted coverage needs no per-entry pass at all there, only sparse products of its
+  incidence ``A``: ``P = exp(A^T log(1 - x))``, the gains ``A diag(a) P``, four products
+  per D-CSG step (exact ones counted apart);
 * ``greedy_state`` updates the discrete gains of growing sets where they change
   (:class:`CoverageGreedyState`), so a greedy step costs the chosen element's
   neighbourhood instead of ``O(nnz)``.
@@ -81,7 +81,7 @@ class _ProductTables:
 
     elements: torch.Tensor  # (E,) long, padding points at the zero slot n
     siblings: torch.Tensor  # (E,) long: elements with the entries of every pair exchanged
-    neg_coeffs: torch.Tensor | None  # (E, 1): -c of the sibling entry; None when all c = 1
+    neg_coeffs: torch.Tensor  # (E, 1): -c of the sibling entry
     scale: torch.Tensor  # (E, 1): a_u c_iu, 0 on padding
     layout: GroupLayout  # the buckets' (targets, width), widths increasing
     constant: torch.Tensor | None  # (n + 1, 1): sum of a_u c_ju over one-element targets
@@ -298,7 +298,7 @@ class _TargetProducts(SetFunction):
         tables = _ProductTables(
             elements=entries,
             siblings=entries[swap],
-            neg_coeffs=None if self._unit_coeffs else -cast(coeffs, xt.dtype)[swap].unsqueeze(-1),
+            neg_coeffs=-cast(coeffs, xt.dtype)[swap].unsqueeze(-1),
             scale=cast(scale, xt.dtype).unsqueeze(-1),
             layout=GroupLayout.of(blocks),
             constant=constant.to(device=xt.device, dtype=xt.dtype).unsqueeze(-1)
@@ -306,23 +306,18 @@ class _TargetProducts(SetFunction):
         self._cast_cache[key] = tables
         return tables
 
-    def _entry_factors(self, xt: torch.Tensor, rest: torch.Tensor, tables: _ProductTables
-                       ) -> torch.Tensor:
+    def _entry_factors(self, xt: torch.Tensor, tables: _ProductTables) -> torch.Tensor:
         """``1 - c_iu x_i`` of every entry's sibling (the other entry of its pair) in the
-        concatenated tables: ``(E, B)``, in the scratch buffer ``coverage.factors``.
-        ``rest`` is ``1 - xt`` (padding row 1)."""
-        if tables.neg_coeffs is None:  # c = 1: gather the factors themselves
-            return _gather_into(rest, tables.siblings, "coverage.factors")
+        concatenated tables: ``(E, B)``, in the scratch buffer ``coverage.factors``."""
         return _gather_into(xt, tables.siblings, "coverage.factors").mul_(
             tables.neg_coeffs).add_(1)
 
     def _gains_vjp(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
-        """Closed-form gains and their derivative, shared by both coverage functions.
+        """Closed-form gains and their derivative through leave-one-out trees (probabilistic
+        coverage; weighted coverage overrides this with sparse products).
 
-        With ``F_iu = 1 - c_iu x_i`` (``c = 1`` for weighted coverage),
-        ``H_j = sum_u a_u c_ju prod_{i != j} F_iu`` and ``gains = (1 - x) H`` (for weighted
-        coverage ``(1 - x_j) prod_{i != j} F_iu = P_u``, the formula of the module
-        docstring). With ``y = v (1 - x)``,
+        With ``F_iu = 1 - c_iu x_i``, ``H_j = sum_u a_u c_ju prod_{i != j} F_iu`` and
+        ``gains = (1 - x) H``. With ``y = v (1 - x)``,
 
             vjp(v)_l = -v_l H_l - sum_u a_u c_lu D_lu,
             D_lu = sum_{j != l} y_j c_ju prod_{i not in {j, l}} F_iu,
@@ -338,11 +333,10 @@ class _TargetProducts(SetFunction):
         xt = self._transposed(x)
         rows = xt.shape[1]
         tables = self._product_tables(xt)
-        rest_padded = torch.rsub(xt, 1)  # 1 - x, and 1 on the padding row
-        rest = rest_padded[:-1]
+        rest = torch.rsub(xt[:-1], 1)
         hidden = xt.new_zeros(xt.shape)  # H, with the padding slot as the last row
         if tables.elements.numel():
-            factors = self._entry_factors(xt, rest_padded, tables)
+            factors = self._entry_factors(xt, tables)
             loo = leave_one_out(factors, tables.layout, tables.scale)  # in place
             hidden.index_add_(0, tables.elements, loo)
             del factors, loo
@@ -356,16 +350,14 @@ class _TargetProducts(SetFunction):
             grad = -vt * hidden
             if tables.elements.numel():
                 y = torch.cat([vt * rest, vt.new_zeros((1, rows))], 0)
-                factors = self._entry_factors(xt, rest_padded, tables)
+                factors = self._entry_factors(xt, tables)
+                # The tangent -y c makes D enter with a plus sign (one pass less).
                 tangent = _gather_into(y, tables.siblings, "coverage.tangent")
-                sign = -1.0  # the tangent is y c, and D enters with a minus sign
-                if tables.neg_coeffs is not None:
-                    tangent.mul_(tables.neg_coeffs)  # -y c: the sign flips (one pass less)
-                    sign = 1.0
+                tangent.mul_(tables.neg_coeffs)
                 d = leave_one_out_tangent(factors, tangent, tables.layout, tables.scale)
                 spread = scratch("coverage.spread", tuple(xt.shape), xt).zero_()
                 spread.index_add_(0, tables.elements, d)
-                grad.add_(spread[:-1], alpha=sign)
+                grad.add_(spread[:-1])
             return self._untransposed(grad, x.shape)
 
         return gains, vjp
@@ -569,8 +561,6 @@ class WeightedCoverage(_TargetProducts):
 
     has_lp_relaxation = True
     _unit_coeffs = True
-    # Batch rows from which gains_vjp uses the shared leave-one-out trees (measured).
-    tree_rows = 16
     # Above this many (rows x incidences), exact zero factors are counted from the entries
     # of the elements at 1; below, for all targets at once by two more sparse products.
     # Measured (batch 1, 1 or 25 elements at 1): the products 1.5-1.9x faster at 10^4
@@ -601,14 +591,9 @@ class WeightedCoverage(_TargetProducts):
         return self._lazy["weighted_incidence"]
 
     def _gains_vjp(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
-        # Few batch rows: two sparse products per derivative (below) beat the per-entry
-        # trees of the shared path, which pay off on wide batches (bench B1-B3).
-        if math.prod(x.shape[:-1]) >= self.tree_rows:
-            return super()._gains_vjp(x)
-        return self._gains_vjp_sparse(x)
-
-    def _gains_vjp_sparse(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
-        """Closed-form derivative through sparse products: with ``V = A^T v`` and
+        """Closed-form derivative through sparse products of the incidence alone (no
+        per-entry pass; measured on CPU 3x to 30x faster than the leave-one-out trees of
+        probabilistic coverage, from batch 1 to 256). With ``V = A^T v`` and
         ``dP_u = a_u V_u``,
 
             d gains / dx_i (v) = -sum_{u in T_i} dP_u prod_{l != i, l covers u} (1 - x_l)

@@ -34,10 +34,6 @@ _MERGE_PADDING = 2048
 # A SparseOperator with at most this many (rows x cols) entries multiplies densely.
 _DENSE_ENTRIES = 1 << 16
 _EMPTY = object()
-# CSR or gather/scatter: entries scattered per row beat CSR from this many columns of x on,
-# when rows hold fewer than _SHORT_ROWS entries on average.
-_WIDE = 64
-_SHORT_ROWS = 8
 
 
 @dataclass(frozen=True)
@@ -153,11 +149,6 @@ class SparseOperator:
             kernel = self._cache[(x.device, x.dtype)] = self._kernel(x)
         if kernel is _EMPTY or x.shape[1] == 0:
             return x.new_zeros((self.shape[0], x.shape[1]))
-        if isinstance(kernel, torch.Tensor) and kernel.layout == torch.sparse_csr and \
-                x.shape[1] >= _WIDE and self._values.numel() < _SHORT_ROWS * self.shape[0]:
-            # Measured on CPU: for wide blocks and rows of a few entries each (the transposed
-            # incidence of a batch), gathering and scattering the entries beats CSR.
-            kernel = self._coo(x)
         x = x.contiguous()
         if isinstance(kernel, tuple):  # index_add over the entries
             rows, cols, values = kernel

@@ -213,7 +213,7 @@ def test_gains_vjp_matches_autograd_including_exact_ones():
 
 @pytest.mark.parametrize("local", [False, True])  # zeros counted by products / locally
 @pytest.mark.parametrize("m", [80, 3000])  # dense and CSR products
-@pytest.mark.parametrize("rows", [1, 7, 40])  # the sparse-product path, and the trees
+@pytest.mark.parametrize("rows", [1, 7, 40])
 def test_weighted_coverage_vjp_with_many_exact_ones(rows, m, local, monkeypatch):
     rng = np.random.default_rng(33 + rows)
     f = relax.WeightedCoverage(rng.random((30, m)) < 0.15, rng.uniform(0.5, 2.0, m))
@@ -221,7 +221,6 @@ def test_weighted_coverage_vjp_with_many_exact_ones(rows, m, local, monkeypatch)
     x0 = torch.from_numpy(rng.random((rows, 30)))
     x0[rng.random((rows, 30)) < 0.2] = 1.0  # targets with zero, one and several zero factors
     _check_gains_vjp(f, x0, rng)
-    assert (rows < f.tree_rows) == (rows < 16)
 
 
 def test_gains_vjp_float32_near_one():
