@@ -592,7 +592,7 @@ class WeightedCoverage(_TargetProducts):
 
     def _gains_vjp(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
         """Closed-form derivative through sparse products of the incidence alone (no
-        per-entry pass; measured on CPU 3x to 30x faster than the leave-one-out trees of
+        per-entry pass; measured on CPU 2x to 30x faster than the leave-one-out trees of
         probabilistic coverage, from batch 1 to 256). With ``V = A^T v`` and
         ``dP_u = a_u V_u``,
 
