@@ -518,7 +518,9 @@ def memory_probe(spec: dict[str, Any]) -> dict[str, Any]:
     Called in a fresh subprocess per case. Building the instance has its own transient
     peak, so on Linux the peak mark is reset after the build (``/proc/self/clear_refs``)
     and read back from ``VmHWM``; elsewhere ``ru_maxrss`` is used, which cannot see below
-    the build's peak (``method`` says which).
+    the build's peak (``method`` says which). With ``spec["profile"]``, the case is then
+    profiled too (:func:`_profile`; in the subprocess, kineto's log lines stay out of the
+    bench's output).
     """
     from solvers import Problem
 
@@ -530,12 +532,16 @@ def memory_probe(spec: dict[str, Any]) -> dict[str, Any]:
     if _reset_peak():
         before = _proc_status("VmRSS") or 0
         run()
-        return {"peak_rss_bytes": _proc_status("VmHWM"), "baseline_rss_bytes": before,
-                "method": "VmHWM after clear_refs"}
-    before = _peak_rss_bytes()
-    run()
-    return {"peak_rss_bytes": _peak_rss_bytes(), "baseline_rss_bytes": before,
-            "method": "ru_maxrss"}
+        result = {"peak_rss_bytes": _proc_status("VmHWM"), "baseline_rss_bytes": before,
+                  "method": "VmHWM after clear_refs"}
+    else:
+        before = _peak_rss_bytes()
+        run()
+        result = {"peak_rss_bytes": _peak_rss_bytes(), "baseline_rss_bytes": before,
+                  "method": "ru_maxrss"}
+    if spec.get("profile"):
+        result["profile"] = _profile(run)
+    return result
 
 
 def _measure_memory(spec: dict[str, Any]) -> dict[str, Any]:
@@ -572,10 +578,13 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
         largest = (n, m, nnz) == sizes.b3_sizes[-1]
         for case in B3_CASES:
             memory: dict[str, Any] = {}
-            if sizes.memory_all_cases or (largest and case == "dcsg forward + backward"):
-                echo(f"  B3 n={n}: peak memory of {case!r} in a subprocess")
+            profiled = largest and case == "dcsg forward + backward"
+            if sizes.memory_all_cases or profiled:
+                echo(f"  B3 n={n}: peak memory of {case!r} in a subprocess"
+                     + (", then its profile" if profiled else ""))
                 memory = _measure_memory({"n": n, "m": m, "nnz": nnz, "k": sizes.b3_k,
-                                          "case": case})
+                                          "case": case, "profile": profiled})
+                profile = memory.get("profile", profile)
             t = times[case]
             table.append({
                 "n": n, "m": m, "nnz": f.nnz, "case": case, "seconds": seconds[case],
@@ -590,8 +599,6 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
         per_size.append({"n": n, "m": m, "nnz": f.nnz, "build_seconds": build,
                          "csg_selected": picked, "seconds": seconds,
                          "dcsg_step_changes": _dcsg_step_changes(problem, w)})
-        if largest:
-            profile = _profile(cases["dcsg forward + backward"])
     targets = []
     last = per_size[-1]
     fb = last["seconds"]["dcsg forward + backward"]
@@ -656,8 +663,9 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
             "(expand + index_add), against 'whole gains product', one CSR product over "
             "every incidence; each the minimum of 20 runs.",
             "The profile: torch.profiler over one D-CSG forward + backward at the largest "
-            "size, operations by self CPU time (the profiler's overhead inflates small "
-            "ops; _UnrolledDCSG's self time is the Python of its steps).",
+            "size (in the memory subprocess, after its measured run), operations by self "
+            "CPU time (the profiler's overhead inflates small ops; _UnrolledDCSG's self "
+            "time is the Python of its steps).",
             "scaling_exponent: log(time ratio) / log(nnz ratio) between the two sizes; "
             "affine_fit: the line through both sizes, fixed seconds per solve plus "
             "nanoseconds per incidence (a large fixed part makes the exponent sub-linear).",
