@@ -404,8 +404,9 @@ def _dcsg_step_changes(problem: Any, w: torch.Tensor) -> dict[str, float]:
     from relax.denormals import flush_denormals
     from solvers.dcsg import _forward
 
+    tau = _b3_solver("dcsg forward", problem).options.tau  # the timed solver's
     with torch.no_grad(), flush_denormals():  # as D-CSG runs
-        last, tapes = _forward(problem, w, 0.1, False, None)
+        last, tapes = _forward(problem, w, tau, False, None)
     steps = tapes[0][1]
     incidence_t = problem.f._incidence().transposed
 
@@ -433,7 +434,7 @@ def _restricted_update_seconds(f: Any, share: float, repeats: int = 20
     """The gains update an incremental D-CSG step would make, ``gains += A diag(a) dP``
     over only ``share`` of the targets (random ones: their entries expanded, then one
     ``index_add_`` into the elements), against the whole product ``A diag(a) P`` (one
-    CSR product). The minimum over ``repeats`` of each, in seconds."""
+    CSR product). Medians of ``repeats`` interleaved rounds, in seconds."""
     from relax.segments import expand_ranges
 
     _, by_target = f._compressed(torch.zeros(1, dtype=DTYPE))
@@ -449,16 +450,9 @@ def _restricted_update_seconds(f: Any, share: float, repeats: int = 20
         entries, owner = expand_ranges(by_target.start[targets], by_target.count[targets])
         torch.zeros(f.n, dtype=DTYPE).index_add_(0, by_target.index[entries], delta[owner])
 
-    def best(fn: Callable[[], Any]) -> float:
-        fn()
-        times = []
-        for _ in range(repeats):
-            start = _clock()
-            fn()
-            times.append(_clock() - start)
-        return min(times)
-
-    return best(restricted), best(lambda: weighted.apply(column))
+    times = _interleaved({"restricted": _timed(restricted),
+                          "whole": _timed(lambda: weighted.apply(column))}, repeats)
+    return times["restricted"]["solve"], times["whole"]["solve"]
 
 
 def _profile(fn: Callable[[], Any], top: int = 8) -> list[dict[str, Any]]:
@@ -661,7 +655,7 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
             "what an update restricted to them would still have to touch. 'restricted "
             "gains update': that share of random targets' entries added into the gains "
             "(expand + index_add), against 'whole gains product', one CSR product over "
-            "every incidence; each the minimum of 20 runs.",
+            "every incidence; each the median of 20 interleaved rounds.",
             "The profile: torch.profiler over one D-CSG forward + backward at the largest "
             "size (in the memory subprocess, after its measured run), operations by self "
             "CPU time (the profiler's overhead inflates small ops; _UnrolledDCSG's self "

@@ -619,23 +619,23 @@ class WeightedCoverage(_TargetProducts):
         ones = torch.nonzero(at_one)  # (elements at 1, 2): element, batch column
         alone = cells = owner = None
         local = rows * self.nnz > self.local_zero_entries
+        divisor = rest
         if ones.shape[0] == 0:
             miss = _log_space_products(incidence.transposed, rest)
         else:
-            nonzero = _log_space_products(incidence.transposed, rest.masked_fill(at_one, 1.0))
+            divisor = rest.masked_fill(at_one, 1.0)  # the factors with each zero made 1
+            nonzero = _log_space_products(incidence.transposed, divisor)
             if local:
                 cells, owner = self._target_cells(ones, rows, x)
-                zeros = torch.zeros(nonzero.numel(), dtype=x.dtype, device=x.device)
-                zeros = zeros.index_add_(0, cells, torch.ones_like(cells, dtype=x.dtype))
-                zeros = zeros.reshape(nonzero.shape)
-                alone = nonzero.reshape(-1)[cells].masked_fill_(
-                    zeros.reshape(-1)[cells] != 1, 0.0)
+                flat = torch.zeros(nonzero.numel(), dtype=x.dtype, device=x.device).index_add_(
+                    0, cells, torch.ones_like(cells, dtype=x.dtype))
+                alone = nonzero.reshape(-1)[cells].masked_fill_(flat[cells] != 1, 0.0)
+                zeros = flat.reshape(nonzero.shape)
             else:  # small: two more sparse products cost less than the index bookkeeping
                 zeros = incidence.transposed.apply(at_one.to(x.dtype))
                 alone = nonzero.masked_fill(zeros != 1, 0.0)
             miss = nonzero.masked_fill_(zeros != 0, 0.0)
         gains = self._untransposed(weighted.apply(miss), x.shape)
-        divisor = rest if alone is None else rest.masked_fill(at_one, 1.0)
 
         def vjp(v: torch.Tensor) -> torch.Tensor:
             vt = v.to(x.dtype).reshape(rows, self._n).T
@@ -660,9 +660,9 @@ class WeightedCoverage(_TargetProducts):
         key = ("element targets", like.device)
         table = self._cast_cache.get(key)
         if table is None:
-            by_e, _ = self._compressed(like)
-            covered = self._cast("covered", self._segments.covered, like, floating=False)
-            table = (by_e.start, by_e.count, torch.searchsorted(covered, by_e.index))
+            by_e = self._segments.by_element()
+            table = tuple(t.to(like.device) for t in
+                          (by_e.start, by_e.count, self._segments.positions(by_e.index)))
             self._cast_cache[key] = table
         start, count, position = table
         element, column = pairs[:, 0], pairs[:, 1]

@@ -3,8 +3,9 @@
 A solver added to the registry later is tested here without editing this file: default
 options on a small weighted-coverage and a small probabilistic-coverage problem, costs of
 shapes ``(n,)``, ``(3, n)``, ``(2, 3, n)`` in float32 and float64, and the registry's
-error paths. Construction may only be skipped for the documented "relaxation missing"
-error (``relax.NotSupportedError``, or a ``ValueError`` that names the relaxation).
+error paths. Every (solver, problem) pair is built once at collection; a pair may only be
+left out for the documented "relaxation missing" error (``relax.NotSupportedError``, or a
+``ValueError`` that names the relaxation), and those errors are checked themselves.
 """
 
 from __future__ import annotations
@@ -51,30 +52,33 @@ def _is_missing_relaxation(err: Exception) -> bool:
         isinstance(err, ValueError) and "relaxation" in str(err))
 
 
-_BUILT: dict[tuple[str, str], Solver] = {}
+def _construct(name: str, kind: str) -> Solver | Exception:
+    """``make(name, problem)`` with default options, or the error it raised."""
+    try:
+        return make(name, PROBLEMS[kind])
+    except Exception as err:  # re-raised by build() unless it is a missing relaxation
+        return err
+
+
+_BUILT = {(name, kind): _construct(name, kind) for name in NAMES for kind in PROBLEM_KINDS}
+MISSING = {pair: err for pair, err in _BUILT.items()
+           if isinstance(err, Exception) and _is_missing_relaxation(err)}
+SUPPORTED = [pair for pair in _BUILT if pair not in MISSING]
 
 
 def build(name: str, kind: str) -> Solver:
-    """``make(name, problem)`` with default options, cached; skips a missing relaxation."""
-    key = (name, kind)
-    if key not in _BUILT:
-        try:
-            _BUILT[key] = make(name, PROBLEMS[kind])
-        except (relax.NotSupportedError, ValueError) as err:
-            if _is_missing_relaxation(err):
-                pytest.skip(f"{name} on {kind}: {err}")
-            raise
-    return _BUILT[key]
+    """The pair's solver (built once); an unexpected construction error is raised here."""
+    built = _BUILT[(name, kind)]
+    if isinstance(built, Exception):
+        raise built
+    return built
 
 
 def build_any(name: str) -> tuple[Solver, Problem]:
     """The solver on the first problem kind whose relaxation it finds."""
     for kind in PROBLEM_KINDS:
-        try:
-            return make(name, PROBLEMS[kind]), PROBLEMS[kind]
-        except (relax.NotSupportedError, ValueError) as err:
-            if not _is_missing_relaxation(err):
-                raise
+        if (name, kind) not in MISSING:
+            return build(name, kind), PROBLEMS[kind]
     raise AssertionError(f"{name}: no contract-test problem is supported")
 
 
@@ -114,8 +118,7 @@ def check_gradient(solver: Solver, problem: Problem, dtype: torch.dtype, seed: i
 
 # ------------------------------------------------------------------------- forward
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
-@pytest.mark.parametrize("kind", PROBLEM_KINDS)
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize(("name", "kind"), SUPPORTED, ids="-".join)
 def test_forward_contract(name, kind, dtype):
     solver = build(name, kind).eval()
     problem = PROBLEMS[kind]
@@ -130,8 +133,7 @@ def test_forward_contract(name, kind, dtype):
             assert problem.value(x, w).shape == shape
 
 
-@pytest.mark.parametrize("kind", PROBLEM_KINDS)
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize(("name", "kind"), SUPPORTED, ids="-".join)
 def test_empty_batch(name, kind):
     solver = build(name, kind).eval()
     for shape in ((0,), (2, 0)):
@@ -143,8 +145,7 @@ def test_empty_batch(name, kind):
 
 @pytest.mark.parametrize("mode", ["eval", "train"])
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
-@pytest.mark.parametrize("kind", PROBLEM_KINDS)
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize(("name", "kind"), SUPPORTED, ids="-".join)
 def test_gradient_contract(name, kind, dtype, mode):
     solver = build(name, kind)
     solver.train(mode == "train")
@@ -152,6 +153,16 @@ def test_gradient_contract(name, kind, dtype, mode):
         check_gradient(solver, PROBLEMS[kind], dtype, seed=7)
     finally:
         solver.eval()
+
+
+def test_missing_relaxations_are_named():
+    # The pairs left out above: each construction failed saying which relaxation the
+    # function lacks and which it provides. Weighted coverage has no conic relaxation.
+    assert ("concave", "coverage") in MISSING
+    assert set(SUPPORTED) | set(MISSING) == set(_BUILT)
+    for (name, kind), err in MISSING.items():
+        assert isinstance(err, relax.NotSupportedError), (name, kind, err)
+        assert name in str(err) and "provides" in str(err), str(err)
 
 
 @pytest.mark.parametrize("name", NAMES)
