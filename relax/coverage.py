@@ -566,6 +566,10 @@ class WeightedCoverage(_TargetProducts):
     # Measured (batch 1, 1 or 25 elements at 1): the products 1.5-1.9x faster at 10^4
     # incidences, 1.0-1.6x at 10^5, 1.4-1.5x slower at 10^6.
     local_zero_entries = 1 << 18
+    # block_rows: about this many (covered targets + elements) x rows entries per block,
+    # and at least min_block_rows rows (see block_rows for the measurements).
+    block_operand_entries = 1 << 20
+    min_block_rows = 32
 
     def __init__(self, incidence: object, weights: object = None,
                  num_targets: int | None = None) -> None:
@@ -651,6 +655,22 @@ class WeightedCoverage(_TargetProducts):
             return self._untransposed(grad, x.shape)
 
         return gains, vjp
+
+    def block_rows(self, like: torch.Tensor) -> int | None:
+        """On CPU, blocks of about ``block_operand_entries`` ``(m' + n) x rows`` entries
+        (the per-step ``(targets, rows)`` and ``(elements, rows)`` operands of the sparse
+        products stay within a few MiB), and never under ``min_block_rows`` rows.
+
+        The sparse-product path has no padded per-entry temporaries, so the trees' rule
+        (:meth:`_TargetProducts.block_rows`) splits its batches far too finely: measured
+        with D-CSG (k = 10, float32, one thread) at batch 32 to 1,024, this rule is as
+        fast or faster everywhere, 2x at 10^5 incidences and 4x at 3 * 10^5 (the trees'
+        rule gave blocks of 7 and 2 rows there).
+        """
+        if like.device.type != "cpu":
+            return None
+        width = len(self._segments.covered) + self._n
+        return max(self.min_block_rows, self.block_operand_entries // width)
 
     def _target_cells(self, pairs: torch.Tensor, rows: int, like: torch.Tensor
                       ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -308,13 +308,35 @@ def test_dcsg_in_blocks_of_rows_equals_one_block(kind, monkeypatch):
     whole = run()
     assert f.block_rows(W) >= 10
     # Blocks of 3 rows (the last one short): same noise, same values and gradients.
-    monkeypatch.setattr(type(f), "block_entries", 3 * f._segments.padded_size())
+    if kind == "coverage":
+        monkeypatch.setattr(type(f), "min_block_rows", 1)
+        width = len(f._segments.covered) + f.n
+        monkeypatch.setattr(type(f), "block_operand_entries", 3 * width + width // 2)
+    else:
+        monkeypatch.setattr(type(f), "block_entries", 3 * f._segments.padded_size())
     assert f.block_rows(W) == 3
     blocked = run()
     for a, b in zip(whole, blocked, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-13)
     assert f.block_rows(torch.empty(0, device="meta")) is None  # no blocking off the CPU
     assert relax.FacilityLocation(np.ones((2, 2))).block_rows(W) is None
+
+
+def test_weighted_coverage_blocks_by_operand_size_not_padded_entries():
+    # 100 elements, each covering 40 of 2,000 targets: (m' + n) x rows entries per block.
+    rng = np.random.default_rng(33)
+    f = relax.WeightedCoverage([rng.choice(2000, 40, replace=False) for _ in range(100)],
+                               num_targets=2000)
+    width = len(f._segments.covered) + f.n
+    like = torch.zeros(5, f.n)
+    assert f.block_rows(like) == max(32, f.block_operand_entries // width)
+    # The trees' rule counts padded entries: far fewer rows than the products need.
+    trees_rule = relax.coverage._TargetProducts.block_rows(f, like)
+    assert trees_rule < f.block_rows(like)
+    # A huge instance still gets the floor of 32 rows, never a block of 1 or 2.
+    wide = relax.WeightedCoverage([[i] for i in range(40_000)])  # 2^20 // 80,000 = 13
+    assert wide.block_rows(like) == 32
+    assert f.block_rows(torch.empty(0, device="meta")) is None
 
 
 # ----------------------------------------------------------------- unchecked points
