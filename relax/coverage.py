@@ -45,7 +45,7 @@ from relax.base import GreedyState, SetFunction
 from relax.incidence import read_entries, read_weights
 from relax.products import GroupLayout, leave_one_out, leave_one_out_tangent, swap_index
 from relax.segments import Segments, expand_ranges, gather_rows
-from relax.workspace import scratch
+from relax.workspace import occurrences, scratch
 
 __all__ = ["CoverageGreedyState", "ProbabilisticCoverage", "WeightedCoverage"]
 
@@ -630,15 +630,17 @@ class WeightedCoverage(_TargetProducts):
             divisor = rest.masked_fill(at_one, 1.0)  # the factors with each zero made 1
             nonzero = _log_space_products(incidence.transposed, divisor)
             if local:
+                # Work on the entries of the elements at 1 only: every target with a zero
+                # factor is one of their cells, and z_u is how often its cell occurs.
                 cells, owner = self._target_cells(ones, rows, x)
-                flat = torch.zeros(nonzero.numel(), dtype=x.dtype, device=x.device).index_add_(
-                    0, cells, torch.ones_like(cells, dtype=x.dtype))
-                alone = nonzero.reshape(-1)[cells].masked_fill_(flat[cells] != 1, 0.0)
-                zeros = flat.reshape(nonzero.shape)
+                flat = nonzero.view(-1)
+                alone = flat[cells].masked_fill_(occurrences(cells, flat.numel()) != 1, 0.0)
+                miss = nonzero
+                flat.index_fill_(0, cells, 0.0)
             else:  # small: two more sparse products cost less than the index bookkeeping
                 zeros = incidence.transposed.apply(at_one.to(x.dtype))
                 alone = nonzero.masked_fill(zeros != 1, 0.0)
-            miss = nonzero.masked_fill_(zeros != 0, 0.0)
+                miss = nonzero.masked_fill_(zeros != 0, 0.0)
         gains = self._untransposed(weighted.apply(miss), x.shape)
 
         def vjp(v: torch.Tensor) -> torch.Tensor:

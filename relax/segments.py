@@ -33,6 +33,11 @@ __all__ = ["Bucket", "Compressed", "Segments", "SparseOperator", "exclusive_cump
 _MERGE_PADDING = 2048
 # A SparseOperator with at most this many (rows x cols) entries multiplies densely.
 _DENSE_ENTRIES = 1 << 16
+# On CPU, blocks of at least this many columns multiply through embedding_bag. Measured
+# (float32, one thread, 10^3 to 10^6 incidences): at 32 to 256 columns it is 1.2-6x
+# faster than torch's CSR @ dense for tall operators (each target's few elements) and
+# 0.9-1.6x for wide ones; at 16 columns and fewer the CSR kernel is faster.
+_BAG_COLUMNS = 32
 _EMPTY = object()
 
 
@@ -75,7 +80,10 @@ class SparseOperator:
     order (its adjoint is ``M^T``, the operator ``transposed``). Small matrices multiply
     densely; otherwise CSR kernels are used where torch has them (float32/float64 on CPU
     and CUDA), an ``index_add`` over the entries elsewhere (half precision, other
-    devices). Casts are cached per device and dtype.
+    devices). On CPU, blocks of at least ``_BAG_COLUMNS`` columns go through
+    ``embedding_bag`` (a sum of rows of ``x`` per row of ``M``, reading the CSR arrays
+    as they are): torch's CSR-times-dense kernel zero-fills and copies its output there.
+    Casts are cached per device and dtype.
     """
 
     def __init__(self, rows: np.ndarray, cols: np.ndarray, values: np.ndarray,
@@ -154,9 +162,24 @@ class SparseOperator:
             rows, cols, values = kernel
             out = x.new_zeros((self.shape[0], x.shape[1]))
             return out.index_add_(0, rows, gather_rows(x, cols) * values.unsqueeze(-1))
-        if x.shape[1] == 1 and kernel.layout == torch.sparse_csr:
-            return (kernel @ x[:, 0]).unsqueeze(1)  # sparse matrix-vector: no dense copies
+        if kernel.layout == torch.sparse_csr:
+            if x.shape[1] == 1:  # sparse matrix-vector: no dense copies
+                return (kernel @ x[:, 0]).unsqueeze(1)
+            if x.shape[1] >= _BAG_COLUMNS and x.device.type == "cpu":
+                return self._bag_product(kernel, x)
         return kernel @ x
+
+    def _bag_product(self, csr: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``M @ x`` as ``embedding_bag``: row ``r`` of the result sums the rows of ``x``
+        at ``M``'s column indices in row ``r``, weighted by its values (unweighted when
+        they are all 1)."""
+        key = ("bag weights", x.device, x.dtype)
+        if key not in self._cache:
+            values = csr.values()
+            self._cache[key] = None if bool((values == 1).all()) else values
+        return torch.nn.functional.embedding_bag(
+            csr.col_indices(), x, csr.crow_indices(), mode="sum",
+            per_sample_weights=self._cache[key], include_last_offset=True)
 
     def _kernel(self, x: torch.Tensor) -> Any:
         if self._values.numel() == 0:

@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["clear", "scratch"]
+__all__ = ["clear", "occurrences", "scratch"]
 
 _local = threading.local()
 
@@ -45,6 +45,30 @@ def scratch(name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tens
         storage = buffers[(name, like.dtype, "storage")] = torch.empty(size, dtype=like.dtype)
     view = buffers[key] = storage[:size].view(shape)
     return view
+
+
+def occurrences(index: torch.Tensor, size: int) -> torch.Tensor:
+    """How many times each entry of ``index`` (values in ``[0, size)``) occurs in it.
+
+    ``(len(index),)`` int32, in work proportional to ``len(index)``: on CPU a per-thread
+    buffer of ``size`` zeros is incremented at ``index``, read there and zeroed there
+    again (also when an error interrupts), so no pass over all ``size`` slots is made;
+    elsewhere a fresh zero tensor (a fill costs little on a GPU). A sort-based
+    ``torch.unique`` measured 2 to 4x slower than a full-size count at 10^5 indices.
+    """
+    if index.device.type != "cpu":
+        counts = torch.zeros(size, dtype=torch.int32, device=index.device)
+        return counts.index_add_(0, index, torch.ones_like(index, dtype=torch.int32))[index]
+    buffers: dict[tuple[Any, ...], torch.Tensor] = _local.__dict__.setdefault(
+        "buffers", {})
+    counts = buffers.get(("occurrences", "zeros"))
+    if counts is None or counts.numel() < size:
+        counts = buffers[("occurrences", "zeros")] = torch.zeros(size, dtype=torch.int32)
+    try:
+        counts.index_add_(0, index, torch.ones_like(index, dtype=torch.int32))
+        return counts[index]
+    finally:
+        counts.index_fill_(0, index, 0)  # the buffer is all zeros between calls
 
 
 def clear() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 
+import pytest
 import torch
 
 from relax import workspace
@@ -24,6 +25,23 @@ def test_scratch_reuses_and_grows_one_buffer_per_name() -> None:
     # Off the CPU a fresh tensor (CUDA's caching allocator already reuses memory).
     meta = workspace.scratch("test.a", (3,), torch.empty(0, device="meta"))
     assert meta.device.type == "meta"
+
+
+def test_occurrences_counts_each_index_and_leaves_the_buffer_zero() -> None:
+    gen = torch.Generator().manual_seed(0)
+    for size, count in [(7, 20), (1000, 50), (1000, 0), (5, 1)]:
+        index = torch.randint(0, size, (count,), generator=gen)
+        expected = torch.bincount(index, minlength=size)[index].to(torch.int32)
+        assert torch.equal(workspace.occurrences(index, size), expected)
+    # Calls of other sizes see no leftover counts, also after an error mid-call.
+    assert torch.equal(workspace.occurrences(torch.tensor([3, 3, 1]), 4),
+                       torch.tensor([2, 2, 1], dtype=torch.int32))
+    with pytest.raises((IndexError, RuntimeError)):
+        workspace.occurrences(torch.tensor([2, 2, 10**9]), 4)  # out of range
+    assert torch.equal(workspace.occurrences(torch.tensor([2, 0]), 4),
+                       torch.tensor([1, 1], dtype=torch.int32))
+    meta = workspace.occurrences(torch.tensor([0, 0], device="meta"), 3)
+    assert meta.device.type == "meta" and meta.shape == (2,)
 
 
 def test_scratch_buffers_are_per_thread() -> None:

@@ -380,6 +380,39 @@ def test_sparse_operator_kernels_agree(dtype):
     assert op.apply(torch.zeros(400, 0, dtype=F64)).shape == (300, 0)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+@pytest.mark.parametrize("weighted", [False, True])
+def test_wide_blocks_use_embedding_bag_and_agree_with_the_dense_product(dtype, weighted,
+                                                                        monkeypatch):
+    rng = np.random.default_rng(35)
+    shape = (700, 150)  # 10^5 entries: above the dense size; rows 600.. are empty
+    rows, cols = rng.integers(0, 600, 3000), rng.integers(0, shape[1], 3000)
+    keep = np.unique(rows * shape[1] + cols, return_index=True)[1]
+    rows, cols = rows[keep], cols[keep]
+    vals = rng.uniform(0.5, 2.0, keep.size) if weighted else np.ones(keep.size)
+    op = SparseOperator(rows, cols, vals, shape)
+    dense = torch.zeros(shape, dtype=F64)
+    dense[rows, cols] = torch.from_numpy(vals)
+    bags = []
+    real = torch.nn.functional.embedding_bag
+    monkeypatch.setattr(torch.nn.functional, "embedding_bag",
+                        lambda *a, **k: bags.append(k["per_sample_weights"]) or real(*a, **k))
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    for columns in (1, 16, 32, 100):
+        x = torch.from_numpy(rng.standard_normal((shape[1], columns)))
+        calls = len(bags)
+        got = op.apply(x.to(dtype))
+        assert got.dtype == dtype and got.shape == (shape[0], columns)
+        torch.testing.assert_close(got.double(), dense @ x, rtol=tol, atol=tol)
+        assert len(bags) - calls == (columns >= 32)  # only wide blocks take the bags
+        back = torch.from_numpy(rng.standard_normal((shape[0], columns)))
+        torch.testing.assert_close(op.transposed.apply(back.to(dtype)).double(), dense.T @ back,
+                                   rtol=tol, atol=tol)
+        assert torch.equal(got[600:], torch.zeros_like(got[600:]))
+    # Unit values multiply unweighted (no per-entry weights read).
+    assert all((w is None) != weighted for w in bags)
+
+
 def test_half_precision_gains_use_the_fallback_kernel():
     rng = np.random.default_rng(33)
     f = relax.WeightedCoverage(rng.random((40, 2000)) < 0.05)
