@@ -563,9 +563,10 @@ class WeightedCoverage(_TargetProducts):
     _unit_coeffs = True
     # Above this many (rows x incidences), exact zero factors are counted from the entries
     # of the elements at 1; below, for all targets at once by two more sparse products.
-    # Measured (batch 1, 1 or 25 elements at 1): the products 1.5-1.9x faster at 10^4
-    # incidences, 1.0-1.6x at 10^5, 1.4-1.5x slower at 10^6.
-    local_zero_entries = 1 << 18
+    # Measured with D-CSG at batch 1 (B3-style instances, k = 20 to 50), the local counts
+    # without full-size passes (workspace.occurrences): the products 1.4x faster at 10^4
+    # incidences, 1.2x at 3 * 10^4, even at 10^5, 1.2x slower at 2 * 10^5.
+    local_zero_entries = 1 << 17
     # block_rows: about this many (covered targets + elements) x rows entries per block,
     # and at least min_block_rows rows (see block_rows for the measurements).
     block_operand_entries = 1 << 20
