@@ -44,6 +44,7 @@ import torch
 from relax.base import GreedyState, SetFunction
 from relax.incidence import read_entries, read_weights
 from relax.products import GroupLayout, leave_one_out, leave_one_out_tangent, swap_index
+from relax.row_products import RowProducts
 from relax.segments import Segments, expand_ranges, gather_rows
 from relax.workspace import occurrences, scratch
 
@@ -717,6 +718,13 @@ class ProbabilisticCoverage(_TargetProducts):
 
     has_lp_relaxation = True
     has_concave_relaxation = True
+    # gains_vjp evaluates rows one by one through sparse products with the call's factors
+    # as values (relax.row_products) for a single row, or while rows * this <= nnz; the
+    # leave-one-out trees otherwise. Measured (gains + vjp, float32, one thread): one row
+    # 1.7-3.2x faster than the trees from 300 to 10^6 incidences; looping over rows 1.1x
+    # at 9,000 incidences and 8 rows, 1.2-1.4x at 6 * 10^4 to 10^5 and 32 to 64 rows,
+    # 3.5x at 10^6 and 16 rows, but 0.6x at 2,000 incidences and 2 rows.
+    row_product_entries = 1 << 11
 
     def __init__(self, probs: object, weights: object = None) -> None:
         e, t, v, n, m = read_entries(probs, "probs", index_lists=False)
@@ -734,6 +742,40 @@ class ProbabilisticCoverage(_TargetProducts):
             table = self._cast("e" + key, bucket.elements, x, floating=False)
             out = out.index_add(0, table.reshape(-1), part.reshape(table.numel(), xt.shape[1]))
         return self._untransposed(torch.rsub(xt[:-1], 1) * out[:-1], x.shape)
+
+    def _gains_vjp(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
+        """Rows one by one through sparse products (:mod:`relax.row_products`) when that
+        pays (``row_product_entries``) and no factor is 0; otherwise the division-free
+        trees (:meth:`_TargetProducts._gains_vjp`)."""
+        rows, n, shape = math.prod(x.shape[:-1]), self._n, x.shape
+        if ((rows == 1 or 0 < rows * self.row_product_entries <= self.nnz)
+                and x.dtype in (torch.float32, torch.float64)
+                and x.device.type in ("cpu", "cuda")):
+            products = self._row_products(x)
+            flat = x.reshape(rows, n)
+            if not products.has_zero_factor(flat):
+                if rows == 1:
+                    gains, one_vjp = products.gains_vjp(flat[0])
+                    return gains.reshape(shape), lambda v: one_vjp(v.reshape(n)).reshape(shape)
+                parts = [products.gains_vjp(row) for row in flat]
+
+                def vjp(v: torch.Tensor) -> torch.Tensor:
+                    cotangents = v.reshape(rows, n)
+                    return torch.stack([row_vjp(cotangents[r]) for r, (_, row_vjp)
+                                        in enumerate(parts)]).reshape(shape)
+
+                return torch.stack([gains for gains, _ in parts]).reshape(shape), vjp
+        return super()._gains_vjp(x)
+
+    def _row_products(self, like: torch.Tensor) -> RowProducts:
+        key = ("row products", like.device, like.dtype)
+        products = self._cast_cache.get(key)
+        if products is None:
+            e, t, p = self._entries
+            products = RowProducts(e, t, p, self._weights.numpy(), self._n, self.m,
+                                   like.device, like.dtype)
+            self._cast_cache[key] = products
+        return products
 
     def _bucket_scale(self, xt: torch.Tensor, key: str, bucket: Any) -> torch.Tensor:
         """``a_u p_ju`` per entry of one bucket: ``(m_b, L)`` (cached)."""

@@ -11,6 +11,7 @@ import torch
 import relax
 from relax.base import GreedyState
 from relax.coverage import CoverageGreedyState
+from relax.row_products import RowProducts
 from relax.segments import SparseOperator
 from solvers import Problem, make
 from solvers.dcsg import unroll
@@ -221,6 +222,91 @@ def test_weighted_coverage_vjp_with_many_exact_ones(rows, m, local, monkeypatch)
     x0 = torch.from_numpy(rng.random((rows, 30)))
     x0[rng.random((rows, 30)) < 0.2] = 1.0  # targets with zero, one and several zero factors
     _check_gains_vjp(f, x0, rng)
+
+
+def _count_row_products(monkeypatch) -> list[int]:
+    calls: list[int] = []
+    real = RowProducts.gains_vjp
+    monkeypatch.setattr(RowProducts, "gains_vjp",
+                        lambda self, x: calls.append(1) or real(self, x))
+    return calls
+
+
+@pytest.mark.parametrize("rows", [1, 5])
+def test_probabilistic_row_products_match_autograd_and_keep_trees_at_zero_factors(
+        rows, monkeypatch):
+    rng = np.random.default_rng(36 + rows)
+    P = rng.uniform(0.05, 0.95, (12, 40)) * (rng.random((12, 40)) < 0.4)
+    P[2, :5] = 1.0  # certain detections: factors 1 - x_2, zero at x_2 = 1
+    f = relax.ProbabilisticCoverage(P, rng.uniform(0.5, 1.5, 40))
+    monkeypatch.setattr(f, "row_product_entries", 1)  # batches row by row too
+    calls = _count_row_products(monkeypatch)
+    x0 = torch.from_numpy(rng.uniform(0.0, 1.0, (rows, 12)))
+    x0[:, 0] = 1.0  # an element at 1 without p = 1: no zero factor
+    x0[:, 2] = 1 - 1e-9  # p = 1 entries just short of a zero factor
+    x0 = x0[0] if rows == 1 else x0
+    _check_gains_vjp(f, x0, rng)
+    assert len(calls) == rows  # every row through the products
+    # The same values as the division-free trees.
+    gains, vjp = f.gains_vjp(x0)
+    tree_gains, tree_vjp = relax.coverage._TargetProducts._gains_vjp(f, x0)
+    v = torch.from_numpy(rng.standard_normal(x0.shape))
+    torch.testing.assert_close(gains, tree_gains, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(vjp(v), tree_vjp(v), rtol=1e-9, atol=1e-9)
+    # A zero factor (p = 1 at x = 1) in any row: the trees, exact there.
+    calls.clear()
+    x1 = x0.clone()
+    x1[..., 2] = 1.0
+    _check_gains_vjp(f, x1, rng)
+    assert not calls
+    # Batches larger than nnz / row_product_entries keep the trees.
+    monkeypatch.setattr(f, "row_product_entries", f.nnz)
+    _check_gains_vjp(f, torch.from_numpy(rng.uniform(0.0, 0.9, (3, 12))), rng)
+    assert not calls
+
+
+def test_probabilistic_row_products_float32_at_scale():
+    rng = np.random.default_rng(42)
+    probs = sp.random(600, 3000, density=0.01, random_state=42, format="csr")
+    probs.data = rng.uniform(0.05, 0.99, probs.nnz)
+    f = relax.ProbabilisticCoverage(probs, rng.uniform(0.5, 2.0, 3000))
+    x64 = torch.from_numpy(rng.uniform(0.0, 0.95, 600))
+    x64[:10] = 1.0
+    v64 = torch.from_numpy(rng.standard_normal(600))
+    want_gains, want_vjp = relax.coverage._TargetProducts._gains_vjp(f, x64)
+    gains, vjp = f.gains_vjp(x64.float())
+    torch.testing.assert_close(gains.double(), want_gains, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(vjp(v64.float()).double(), want_vjp(v64), rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize(("hard", "noise"), [(False, False), (True, True)])
+def test_fused_dcsg_on_probabilistic_rows_equals_the_recorded_unroll(hard, noise,
+                                                                     monkeypatch):
+    # Batch 1 and a batch evaluated row by row (row products), against autograd of the
+    # bucket formula; P has certain detections, so saturated steps meet zero factors.
+    rng = np.random.default_rng(43)
+    P = rng.uniform(0.1, 1.0, (9, 25)) * (rng.random((9, 25)) < 0.4)
+    P[1, 0] = 1.0
+    f = relax.ProbabilisticCoverage(P)
+    monkeypatch.setattr(f, "row_product_entries", 1)
+    calls = _count_row_products(monkeypatch)
+    problem = Problem(f, k=4, lam=0.8)
+    single = f.gains(torch.zeros(9, dtype=F64))
+    for W in (torch.from_numpy(rng.uniform(0.1, 0.9, 9)) * single,
+              torch.from_numpy(rng.uniform(0.1, 0.9, (3, 9))) * single):
+        for tau in (0.05, 0.7):
+            solver = make("dcsg", problem, tau=tau, hard=hard, noise=noise, seed=3)
+            w = W.clone().requires_grad_()
+            x = solver(w)
+            ref_solver = make("dcsg", problem, tau=tau, hard=hard, noise=noise, seed=3)
+            w_ref = W.clone().requires_grad_()
+            x_ref = unroll(problem, w_ref, tau, hard, ref_solver._noise(W) if noise else None)
+            torch.testing.assert_close(x, x_ref, rtol=1e-12, atol=1e-12)
+            probe = torch.from_numpy(rng.standard_normal(x.shape))
+            (g,) = torch.autograd.grad((x * probe).sum(), w)
+            (g_ref,) = torch.autograd.grad((x_ref * probe).sum(), w_ref)
+            torch.testing.assert_close(g, g_ref, rtol=1e-9, atol=1e-9)
+    assert calls
 
 
 def test_gains_vjp_float32_near_one():
