@@ -183,13 +183,20 @@ def _costs(f: Any, rng: np.random.Generator, shape: tuple[int, ...], low: float,
     return torch.from_numpy(rng.uniform(low, high, shape + (f.n,)) * single).to(DTYPE)
 
 
-def _b3_instance(n: int, m: int, nnz: int) -> tuple[Any, torch.Tensor, float]:
-    """The B3/B4 instance: unweighted coverage and batch-1 costs; also its build time."""
-    from relax import WeightedCoverage
+def _b3_instance(n: int, m: int, nnz: int, kind: str = "coverage"
+                 ) -> tuple[Any, torch.Tensor, float]:
+    """The B3/B4 instance: unweighted coverage (``kind="probabilistic"``: the same
+    incidences with detection probabilities U(0.2, 0.9)) and batch-1 costs; also its
+    build time."""
+    from relax import ProbabilisticCoverage, WeightedCoverage
 
     incidence = _random_incidence(n, m, nnz, seed=n)
     start = _clock()
-    f = WeightedCoverage(incidence)
+    if kind == "probabilistic":
+        incidence.data = np.random.default_rng(n + 2).uniform(0.2, 0.9, incidence.nnz)
+        f: Any = ProbabilisticCoverage(incidence)
+    else:
+        f = WeightedCoverage(incidence)
     build = _clock() - start
     w = _costs(f, np.random.default_rng(n + 1), (), 0.05, 0.4)
     return f, w, build
@@ -593,6 +600,7 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
         per_size.append({"n": n, "m": m, "nnz": f.nnz, "build_seconds": build,
                          "csg_selected": picked, "seconds": seconds,
                          "dcsg_step_changes": _dcsg_step_changes(problem, w)})
+    probabilistic = _b3_probabilistic(sizes)
     targets = []
     last = per_size[-1]
     fb = last["seconds"]["dcsg forward + backward"]
@@ -638,6 +646,7 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
         "affine_fit": affine,
         "dcsg_profile": {"n": per_size[-1]["n"], "case": "dcsg forward + backward",
                          "top_ops": profile},
+        "probabilistic_rows": probabilistic,
         "targets": targets,
         "notes": [
             "csg updates only the gains of elements sharing a target with the chosen one "
@@ -663,8 +672,35 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
             "scaling_exponent: log(time ratio) / log(nnz ratio) between the two sizes; "
             "affine_fit: the line through both sizes, fixed seconds per solve plus "
             "nanoseconds per incidence (a large fixed part makes the exponent sub-linear).",
+            "probabilistic_rows: the same incidences as probabilistic coverage (detection "
+            "probabilities U(0.2, 0.9)), CSG (incremental) and D-CSG forward + backward, "
+            "timed the same way; no target is set on them.",
         ],
     }
+
+
+B3_PROBABILISTIC_CASES = ("csg", "dcsg forward + backward")
+
+
+def _b3_probabilistic(sizes: Sizes) -> list[dict[str, Any]]:
+    """B3's sizes on probabilistic coverage: CSG and D-CSG forward + backward."""
+    from solvers import Problem
+
+    rows = []
+    for n, m, nnz in sizes.b3_sizes:
+        f, w, _ = _b3_instance(n, m, nnz, "probabilistic")
+        problem = Problem(f, k=sizes.b3_k, lam=1.0)
+        probe = torch.from_numpy(np.random.default_rng(5).standard_normal(n)).to(DTYPE)
+        times = _interleaved({case: _b3_case(case, problem, w, probe)
+                              for case in B3_PROBABILISTIC_CASES}, sizes.b3_repeats)
+        seconds = {case: t.get("total", t.get("solve")) for case, t in times.items()}
+        for case in B3_PROBABILISTIC_CASES:
+            rows.append({"n": n, "m": m, "nnz": f.nnz, "case": case,
+                         "seconds": seconds[case],
+                         "forward_seconds": times[case].get("forward"),
+                         "backward_seconds": times[case].get("backward"),
+                         "ratio_to_csg": _ratio(seconds[case], seconds["csg"])})
+    return rows
 
 
 def _mib(value: int | None) -> float | None:
@@ -934,6 +970,12 @@ def _b3_tables(result: dict[str, Any]) -> list[tuple[list[str], list[list[Any]]]
                         "(max)", "their targets (share)", "softmax support (mean)",
                         "its targets (share)", "restricted gains update (ms)",
                         "whole gains product (ms)"], steps))
+    probabilistic = result.get("probabilistic_rows")
+    if probabilistic:
+        tables.append((["n", "nnz", "case (probabilistic coverage)", "time (s)", "forward (s)",
+                        "backward (s)", "/ csg"],
+                       [[r["n"], r["nnz"], r["case"], r["seconds"], r["forward_seconds"],
+                         r["backward_seconds"], r["ratio_to_csg"]] for r in probabilistic]))
     profile = result.get("dcsg_profile")
     if profile and profile.get("top_ops"):
         tables.append(([f"op (D-CSG forward + backward, n = {profile['n']})", "calls",

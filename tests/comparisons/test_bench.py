@@ -85,6 +85,15 @@ def check_report(report: dict, names: list[str]) -> None:
         shares = [op["share"] for op in profile["top_ops"]]
         assert shares == sorted(shares, reverse=True) and 0 < sum(shares) <= 1 + 1e-9
         assert any(op["op"] == "aten::addmv" for op in profile["top_ops"])
+        prob = b3["probabilistic_rows"]
+        assert [(r["n"], r["case"]) for r in prob] == [
+            (n, case) for n, _, _ in b3["settings"]["sizes"]
+            for case in bench.B3_PROBABILISTIC_CASES]
+        for r in prob:
+            assert r["seconds"] > 0 and r["ratio_to_csg"] > 0
+            assert (r["backward_seconds"] is None) == (r["case"] == "csg")
+            if r["case"] == "csg":
+                assert r["ratio_to_csg"] == pytest.approx(1.0)
     if "B4" in names and "skipped" not in report["benchmarks"]["B4"]:
         for r in report["benchmarks"]["B4"]["rows"]:
             assert r["identical_naive"], "greedy and apricot's naive greedy differ"
@@ -97,6 +106,8 @@ def check_files(out: Path, names: list[str]) -> dict:
     assert text.startswith("# Performance\n")
     for name in names:
         assert f"## {name}: " in text
+    if "B3" in names:
+        assert "case (probabilistic coverage)" in text
     assert "## Provenance" in text and "Git commit" in text
     assert "| --- |" in text
     return data
