@@ -565,9 +565,9 @@ class WeightedCoverage(_TargetProducts):
     # Above this many (rows x incidences), exact zero factors are counted from the entries
     # of the elements at 1; below, for all targets at once by two more sparse products.
     # Measured with D-CSG at batch 1 (B3-style instances, k = 20 to 50), the local counts
-    # without full-size passes (workspace.occurrences): the products 1.4x faster at 10^4
-    # incidences, 1.2x at 3 * 10^4, even at 10^5, 1.2x slower at 2 * 10^5.
-    local_zero_entries = 1 << 17
+    # without full-size passes (workspace.occurrences): the products 1.2x faster at 10^4
+    # incidences and 1.1x at 3 * 10^4; 1.06x slower at 10^5 and 1.2x at 2 * 10^5.
+    local_zero_entries = 1 << 16
     # block_rows: about this many (covered targets + elements) x rows entries per block,
     # and at least min_block_rows rows (see block_rows for the measurements).
     block_operand_entries = 1 << 20
@@ -636,7 +636,8 @@ class WeightedCoverage(_TargetProducts):
                 # factor is one of their cells, and z_u is how often its cell occurs.
                 cells, owner = self._target_cells(ones, rows, x)
                 flat = nonzero.view(-1)
-                alone = flat[cells].masked_fill_(occurrences(cells, flat.numel()) != 1, 0.0)
+                alone = torch.index_select(flat, 0, cells).masked_fill_(
+                    occurrences(cells, flat.numel()) != 1, 0.0)
                 miss = nonzero
                 flat.index_fill_(0, cells, 0.0)
             else:  # small: two more sparse products cost less than the index bookkeeping
@@ -651,9 +652,10 @@ class WeightedCoverage(_TargetProducts):
             # At x_i = 1 every target of i has P_u = 0: the quotient is 0 there.
             grad = incidence.apply(dmiss * miss).div_(divisor).neg_()
             if alone is not None and local:
-                terms = dmiss.reshape(-1)[cells] * alone
+                terms = torch.index_select(dmiss.view(-1), 0, cells).mul_(alone)
                 at = torch.zeros(ones.shape[0], dtype=x.dtype, device=x.device)
-                grad[ones[:, 0], ones[:, 1]] = at.index_add_(0, owner, terms).neg_()
+                grad.view(-1).index_copy_(0, ones[:, 0] * rows + ones[:, 1],
+                                          at.index_add_(0, owner, terms).neg_())
             elif alone is not None:
                 grad = torch.where(at_one, incidence.apply(dmiss * alone).neg_(), grad)
             return self._untransposed(grad, x.shape)
@@ -690,8 +692,12 @@ class WeightedCoverage(_TargetProducts):
             self._cast_cache[key] = table
         start, count, position = table
         element, column = pairs[:, 0], pairs[:, 1]
-        entries, owner = _expand(start[element], count[element])
-        return position[entries] * rows + column[owner], owner
+        entries, owner = _expand(torch.index_select(start, 0, element),
+                                 torch.index_select(count, 0, element))
+        cells = torch.index_select(position, 0, entries)
+        if rows == 1:  # one batch column: the cell is the target's position
+            return cells, owner
+        return cells.mul_(rows).add_(torch.index_select(column, 0, owner)), owner
 
     def lp_relaxation(self, x: Any) -> tuple[Any, list[Any]]:
         """``sum_u a_u min(1, sum_i A_iu x_i)``: concave, exact at 0/1 points."""

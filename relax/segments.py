@@ -387,7 +387,10 @@ def expand_ranges(start: torch.Tensor, count: torch.Tensor) -> tuple[torch.Tenso
     owner = torch.repeat_interleave(torch.arange(count.shape[0], device=count.device), count,
                                     output_size=total)
     first = torch.cumsum(count, 0) - count  # where each range starts in the output
-    positions = torch.arange(total, device=count.device) + (start - first)[owner]
+    # index_select, not t[index]: the advanced-indexing path costs several times more
+    # per call on the small tensors of local updates (measured on CPU, ~12 us vs ~3 us).
+    positions = torch.arange(total, device=count.device).add_(
+        torch.index_select(start - first, 0, owner))
     return positions, owner
 
 

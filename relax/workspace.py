@@ -58,7 +58,8 @@ def occurrences(index: torch.Tensor, size: int) -> torch.Tensor:
     """
     if index.device.type != "cpu":
         counts = torch.zeros(size, dtype=torch.int32, device=index.device)
-        return counts.index_add_(0, index, torch.ones_like(index, dtype=torch.int32))[index]
+        counts.index_add_(0, index, torch.ones_like(index, dtype=torch.int32))
+        return torch.index_select(counts, 0, index)
     buffers: dict[tuple[Any, ...], torch.Tensor] = _local.__dict__.setdefault(
         "buffers", {})
     counts = buffers.get(("occurrences", "zeros"))
@@ -66,7 +67,7 @@ def occurrences(index: torch.Tensor, size: int) -> torch.Tensor:
         counts = buffers[("occurrences", "zeros")] = torch.zeros(size, dtype=torch.int32)
     try:
         counts.index_add_(0, index, torch.ones_like(index, dtype=torch.int32))
-        return counts[index]
+        return torch.index_select(counts, 0, index)
     finally:
         counts.index_fill_(0, index, 0)  # the buffer is all zeros between calls
 
