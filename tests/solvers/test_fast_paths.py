@@ -265,6 +265,30 @@ def test_probabilistic_row_products_match_autograd_and_keep_trees_at_zero_factor
     assert not calls
 
 
+def test_probabilistic_row_products_edge_cases(monkeypatch):
+    calls = _count_row_products(monkeypatch)
+    # No entries at all; an element covering nothing and a target nobody covers.
+    empty = relax.ProbabilisticCoverage(np.zeros((3, 4)))
+    gains, vjp = empty.gains_vjp(torch.rand(3, dtype=F64))
+    assert torch.equal(gains, torch.zeros(3, dtype=F64))
+    assert torch.equal(vjp(torch.ones(3, dtype=F64)), torch.zeros(3, dtype=F64))
+    sparse = relax.ProbabilisticCoverage(np.array([[0.5, 0, 0], [0, 0, 0], [0.3, 0.9, 0]]))
+    _check_gains_vjp(sparse, torch.tensor([0.2, 1.0, 1.0], dtype=F64), np.random.default_rng(0))
+    assert len(calls) == 2  # both through the products
+    # A probability that is 1 in float32 only: at x = 1 its factor is 0 there, so float32
+    # keeps the trees while float64 takes the products; both agree with float64's values.
+    near = relax.ProbabilisticCoverage(np.array([[1 - 1e-10, 0.4], [0.2, 0.7]]))
+    x = torch.tensor([1.0, 0.3], dtype=F64)
+    calls.clear()
+    want_gains, want_vjp = near.gains_vjp(x)
+    assert len(calls) == 1
+    gains, vjp = near.gains_vjp(x.float())
+    assert len(calls) == 1
+    torch.testing.assert_close(gains.double(), want_gains, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(vjp(torch.ones(2)).double(), want_vjp(torch.ones(2, dtype=F64)),
+                               rtol=1e-6, atol=1e-6)
+
+
 def test_probabilistic_row_products_float32_at_scale():
     rng = np.random.default_rng(42)
     probs = sp.random(600, 3000, density=0.01, random_state=42, format="csr")
