@@ -319,17 +319,7 @@ def test_fused_dcsg_on_probabilistic_rows_equals_the_recorded_unroll(hard, noise
     for W in (torch.from_numpy(rng.uniform(0.1, 0.9, 9)) * single,
               torch.from_numpy(rng.uniform(0.1, 0.9, (3, 9))) * single):
         for tau in (0.05, 0.7):
-            solver = make("dcsg", problem, tau=tau, hard=hard, noise=noise, seed=3)
-            w = W.clone().requires_grad_()
-            x = solver(w)
-            ref_solver = make("dcsg", problem, tau=tau, hard=hard, noise=noise, seed=3)
-            w_ref = W.clone().requires_grad_()
-            x_ref = unroll(problem, w_ref, tau, hard, ref_solver._noise(W) if noise else None)
-            torch.testing.assert_close(x, x_ref, rtol=1e-12, atol=1e-12)
-            probe = torch.from_numpy(rng.standard_normal(x.shape))
-            (g,) = torch.autograd.grad((x * probe).sum(), w)
-            (g_ref,) = torch.autograd.grad((x_ref * probe).sum(), w_ref)
-            torch.testing.assert_close(g, g_ref, rtol=1e-9, atol=1e-9)
+            _check_fused_against_unroll(problem, W, tau, hard, noise, rng)
     assert calls
 
 
@@ -368,19 +358,26 @@ def test_fused_dcsg_equals_the_recorded_unroll(kind, hard, noise):
     rng = np.random.default_rng(30)
     problem, W = _dcsg_problem(rng, kind)
     for tau in (0.05, 0.7):
-        solver = make("dcsg", problem, tau=tau, hard=hard, noise=noise, seed=3)
-        w = W.clone().requires_grad_()
-        x = solver(w)
-        assert x.grad_fn is not None and "UnrolledDCSG" in type(x.grad_fn).__name__
-        # A solver seeded alike draws the same noise as the call above.
-        solver_ref = make("dcsg", problem, tau=tau, hard=hard, noise=noise, seed=3)
-        w_ref = W.clone().requires_grad_()
-        x_ref = unroll(problem, w_ref, tau, hard, solver_ref._noise(W) if noise else None)
-        torch.testing.assert_close(x, x_ref, rtol=1e-12, atol=1e-12)
-        probe = torch.from_numpy(rng.standard_normal(x.shape))
-        (g,) = torch.autograd.grad((x * probe).sum(), w)
-        (g_ref,) = torch.autograd.grad((x_ref * probe).sum(), w_ref)
-        torch.testing.assert_close(g, g_ref, rtol=1e-9, atol=1e-9)
+        _check_fused_against_unroll(problem, W, tau, hard, noise, rng)
+
+
+def _check_fused_against_unroll(problem: Problem, W: torch.Tensor, tau: float, hard: bool,
+                                noise: bool, rng: np.random.Generator) -> None:
+    """The hand-differentiated D-CSG against the recorded :func:`unroll`: values and
+    gradients along a random probe."""
+    solver = make("dcsg", problem, tau=tau, hard=hard, noise=noise, seed=3)
+    w = W.clone().requires_grad_()
+    x = solver(w)
+    assert x.grad_fn is not None and "UnrolledDCSG" in type(x.grad_fn).__name__
+    # A solver seeded alike draws the same noise as the call above.
+    solver_ref = make("dcsg", problem, tau=tau, hard=hard, noise=noise, seed=3)
+    w_ref = W.clone().requires_grad_()
+    x_ref = unroll(problem, w_ref, tau, hard, solver_ref._noise(W) if noise else None)
+    torch.testing.assert_close(x, x_ref, rtol=1e-12, atol=1e-12)
+    probe = torch.from_numpy(rng.standard_normal(x.shape))
+    (g,) = torch.autograd.grad((x * probe).sum(), w)
+    (g_ref,) = torch.autograd.grad((x_ref * probe).sum(), w_ref)
+    torch.testing.assert_close(g, g_ref, rtol=1e-9, atol=1e-9)
 
 
 def test_fused_dcsg_double_backward_and_no_grad_paths():
