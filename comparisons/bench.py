@@ -635,7 +635,9 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
                                "against nnz in 0.8-1.2)", e, 0.8 <= e <= 1.2))
     return {
         "title": "B3: " + BENCHMARKS["B3"],
-        "settings": {"function": "WeightedCoverage, unweighted, uniformly random incidences",
+        "settings": {"function": "WeightedCoverage, unweighted, uniformly random incidences "
+                                 "(the probabilistic-coverage table: the same incidences with "
+                                 "detection probabilities U(0.2, 0.9))",
                      "k": sizes.b3_k, "lam": 1.0, "batch": 1,
                      "costs": "U(0.05, 0.4) x singleton value", "rounds": sizes.b3_repeats,
                      "sizes": [list(s) for s in sizes.b3_sizes]},
