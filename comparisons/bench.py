@@ -566,13 +566,13 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
     table = []
     per_size = []
     profile: list[dict[str, Any]] = []
+    instances = []
     for n, m, nnz in sizes.b3_sizes:
         f, w, build = _b3_instance(n, m, nnz)
-        problem = Problem(f, k=sizes.b3_k, lam=1.0)
-        probe = torch.from_numpy(np.random.default_rng(5).standard_normal(n)).to(DTYPE)
-        cases = {case: _b3_case(case, problem, w, probe) for case in B3_CASES}
-        times = _interleaved(cases, sizes.b3_repeats)
-        seconds = {case: times[case].get("total", times[case].get("solve")) for case in cases}
+        instances.append((n, m, nnz, f, w, build, Problem(f, k=sizes.b3_k, lam=1.0)))
+    all_times = _interleaved_sizes(instances, B3_CASES, sizes.b3_repeats)
+    for (n, m, nnz, f, w, build, problem), times in zip(instances, all_times, strict=True):
+        seconds = {case: times[case].get("total", times[case].get("solve")) for case in times}
         base = seconds["csg"]
         full = seconds["csg full re-evaluation"]
         picked = int(_b3_solver("csg", problem)(w).sum())
@@ -684,17 +684,35 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
 B3_PROBABILISTIC_CASES = ("csg", "dcsg forward + backward")
 
 
+def _interleaved_sizes(instances: list[tuple[Any, ...]], case_names: tuple[str, ...],
+                       repeats: int) -> list[dict[str, dict[str, float]]]:
+    """:func:`_interleaved` over every case of every size at once, per size.
+
+    ``instances``: ``(n, m, nnz, f, w, build, problem)`` per size. The exponent compares
+    sizes, so each round visits all of them: a slowdown of the machine while one size's
+    cases alone ran (measured: one moved B3's exponent from 0.78 to 0.885) then hits
+    every size alike.
+    """
+    cases = {}
+    for n, _, _, _, w, _, problem in instances:
+        probe = torch.from_numpy(np.random.default_rng(5).standard_normal(n)).to(DTYPE)
+        for case in case_names:
+            cases[f"{n}|{case}"] = _b3_case(case, problem, w, probe)
+    times = _interleaved(cases, repeats)
+    return [{case: times[f"{n}|{case}"] for case in case_names} for n, *_ in instances]
+
+
 def _b3_probabilistic(sizes: Sizes) -> list[dict[str, Any]]:
     """B3's sizes on probabilistic coverage: CSG and D-CSG forward + backward."""
     from solvers import Problem
 
     rows = []
+    instances = []
     for n, m, nnz in sizes.b3_sizes:
-        f, w, _ = _b3_instance(n, m, nnz, "probabilistic")
-        problem = Problem(f, k=sizes.b3_k, lam=1.0)
-        probe = torch.from_numpy(np.random.default_rng(5).standard_normal(n)).to(DTYPE)
-        times = _interleaved({case: _b3_case(case, problem, w, probe)
-                              for case in B3_PROBABILISTIC_CASES}, sizes.b3_repeats)
+        f, w, build = _b3_instance(n, m, nnz, "probabilistic")
+        instances.append((n, m, nnz, f, w, build, Problem(f, k=sizes.b3_k, lam=1.0)))
+    all_times = _interleaved_sizes(instances, B3_PROBABILISTIC_CASES, sizes.b3_repeats)
+    for (n, m, _, f, _, _, _), times in zip(instances, all_times, strict=True):
         seconds = {case: t.get("total", t.get("solve")) for case, t in times.items()}
         for case in B3_PROBABILISTIC_CASES:
             rows.append({"n": n, "m": m, "nnz": f.nnz, "case": case,

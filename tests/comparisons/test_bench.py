@@ -224,3 +224,23 @@ def test_dcsg_step_changes_match_a_plain_loop() -> None:
     assert changes["coordinates_changed_mean"] == pytest.approx(np.mean(moved_counts))
     assert changes["coordinates_changed_max"] == max(moved_counts)
     assert changes["targets_changed_mean_fraction"] == pytest.approx(np.mean(target_shares))
+
+
+def test_b3_rounds_visit_every_size(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The exponent compares sizes: each timed round must run every size's cases, so a
+    # slowdown of the machine cannot land on one size alone.
+    log: list[tuple[int, str]] = []
+
+    def fake_case(case: str, problem: int, w: torch.Tensor, probe: torch.Tensor):
+        def run() -> dict[str, float]:
+            log.append((problem, case))
+            return {"solve": float(problem)}
+        return run
+
+    monkeypatch.setattr(bench, "_b3_case", fake_case)
+    instances = [(n, 0, 0, None, torch.zeros(n), 0.0, n) for n in (3, 7)]
+    times = bench._interleaved_sizes(instances, ("a", "b"), repeats=2)
+    one_round = [(3, "a"), (3, "b"), (7, "a"), (7, "b")]
+    assert log == one_round * 3  # the warm-up, then two rounds, each over both sizes
+    assert [t["a"]["solve"] for t in times] == [3.0, 7.0]
+    assert all(t["b"]["rounds"] == 2 for t in times)
