@@ -87,7 +87,7 @@ class Sizes:
     b3_sizes: tuple[tuple[int, int, int], ...] = ((1_000, 10_000, 100_000),
                                                  (10_000, 100_000, 1_000_000))
     b3_k: int = 50
-    b3_repeats: int = 3
+    b3_repeats: int = 5
     memory_all_cases: bool = True
 
 
