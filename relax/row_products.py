@@ -69,14 +69,18 @@ class RowProducts:
         self._e = _Layout(elements[by_element], targets[by_element], elements[by_element], n,
                           device)
         p = torch.from_numpy(probs)
+        a = torch.from_numpy(weights[targets])
         self._neg_p_t = (-p[by_target]).to(device=device, dtype=dtype)
-        self._p_e = p[by_element].to(device=device, dtype=dtype)
-        self._neg_p_e = -self._p_e
-        self._c_e = (p * torch.from_numpy(weights[targets]))[by_element].to(device=device,
-                                                                             dtype=dtype)
+        p_e = p[by_element].to(device=device, dtype=dtype)
+        self._neg_p_e = -p_e
+        self._c_e = (p * a)[by_element].to(device=device, dtype=dtype)
+        # 1 / a_u per entry (0 where a_u = 0, whose c_e is 0 too): c p / F^2 = (c / F)^2 / a.
+        self._inv_a_e = torch.where(a > 0, 1 / a, 0.0)[by_element].to(device=device,
+                                                                        dtype=dtype)
         self._ones = torch.ones(n, dtype=dtype, device=device)
+        self._one = torch.ones((), dtype=dtype, device=device)
         # Elements with an entry p = 1 in this dtype: only they can make a factor 0.
-        unit = np.unique(elements[by_element][self._p_e.cpu().numpy() == 1])
+        unit = np.unique(elements[by_element][p_e.cpu().numpy() == 1])
         self._unit_elements = torch.from_numpy(unit.astype(np.int64)).to(device)
 
     def has_zero_factor(self, x: torch.Tensor) -> bool:
@@ -87,8 +91,15 @@ class RowProducts:
         return bool((x.index_select(-1, self._unit_elements) == 1).any())
 
     def _factors(self, layout: _Layout, neg_p: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """``1 - p_e x_i`` in ``layout``'s entry order (a fresh buffer)."""
-        return torch.index_select(x, 0, layout.gather).mul_(neg_p).add_(1)
+        """``1 - p_e x_i`` in ``layout``'s entry order: a fresh buffer, one fused pass
+        after the gather."""
+        gathered = torch.index_select(x, 0, layout.gather)
+        return torch.addcmul(self._one.expand_as(gathered), gathered, neg_p, out=gathered)
+
+    def _ratio(self, x: torch.Tensor) -> torch.Tensor:
+        """``c_e / F_e`` by element, divided in place in the factors' buffer."""
+        factors = self._factors(self._e, self._neg_p_e, x)
+        return torch.div(self._c_e, factors, out=factors)
 
     @staticmethod
     def _product(layout: _Layout, values: torch.Tensor, shape: tuple[int, int],
@@ -106,8 +117,7 @@ class RowProducts:
         log_miss = self._product(self._t, self._factors(self._t, self._neg_p_t, x).log_(),
                                  (m, n), self._ones)
         miss = log_miss.exp_()  # P_u (1 for targets nobody covers: never read)
-        factors_e = self._factors(self._e, self._neg_p_e, x)
-        hidden = self._product(self._e, torch.div(self._c_e, factors_e), (n, m), miss)
+        hidden = self._product(self._e, self._ratio(x), (n, m), miss)
         rest = torch.rsub(x, 1)
         gains = rest * hidden
 
@@ -116,12 +126,11 @@ class RowProducts:
             y = v * rest
             # The factors are recomputed (two gathers) rather than kept for every step.
             factors_t = self._factors(self._t, self._neg_p_t, x)
-            spread = self._product(self._t, factors_t.reciprocal_().mul_(self._neg_p_t).neg_(),
-                                   (m, n), y)  # S = A^T_{p/F} y
-            factors_e = self._factors(self._e, self._neg_p_e, x)
-            ratio = torch.div(self._c_e, factors_e)  # c / F
-            outer = self._product(self._e, ratio, (n, m), miss * spread)
-            inner = self._product(self._e, ratio.mul_(self._p_e).div_(factors_e), (n, m), miss)
-            return torch.addcmul(outer.neg_().addcmul_(v, hidden, value=-1), y, inner)
+            neg_spread = self._product(  # -S = A^T_{-p/F} y
+                self._t, torch.div(self._neg_p_t, factors_t, out=factors_t), (m, n), y)
+            ratio = self._ratio(x)  # c / F
+            neg_outer = self._product(self._e, ratio, (n, m), miss * neg_spread)
+            inner = self._product(self._e, ratio.square_().mul_(self._inv_a_e), (n, m), miss)
+            return torch.addcmul(neg_outer.addcmul_(v, hidden, value=-1), y, inner)
 
         return gains, vjp

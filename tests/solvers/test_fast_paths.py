@@ -238,7 +238,9 @@ def test_probabilistic_row_products_match_autograd_and_keep_trees_at_zero_factor
     rng = np.random.default_rng(36 + rows)
     P = rng.uniform(0.05, 0.95, (12, 40)) * (rng.random((12, 40)) < 0.4)
     P[2, :5] = 1.0  # certain detections: factors 1 - x_2, zero at x_2 = 1
-    f = relax.ProbabilisticCoverage(P, rng.uniform(0.5, 1.5, 40))
+    weights = rng.uniform(0.5, 1.5, 40)
+    weights[[3, 7]] = 0.0  # targets worth nothing (their 1 / a is never formed)
+    f = relax.ProbabilisticCoverage(P, weights)
     monkeypatch.setattr(f, "row_product_entries", 1)  # batches row by row too
     calls = _count_row_products(monkeypatch)
     x0 = torch.from_numpy(rng.uniform(0.0, 1.0, (rows, 12)))
