@@ -343,11 +343,19 @@ def _b2_figure(result: dict[str, Any], out: Path) -> str:
 
 def _b3_figure(result: dict[str, Any], out: Path) -> str:
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 4))
-    cases = list(dict.fromkeys(r["case"] for r in result["rows"]))
-    for case in cases:
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    colors = {}
+    for case in dict.fromkeys(r["case"] for r in result["rows"]):
         rows = sorted((r for r in result["rows"] if r["case"] == case), key=lambda r: r["nnz"])
-        ax.plot([r["nnz"] for r in rows], [r["seconds"] for r in rows], marker="o", label=case)
+        (line,) = ax.plot([r["nnz"] for r in rows], [r["seconds"] for r in rows], marker="o",
+                          label=case)
+        colors[case] = line.get_color()
+    # Probabilistic coverage: the same case's colour, dashed, square markers.
+    for case in dict.fromkeys(r["case"] for r in result.get("probabilistic_rows", [])):
+        rows = sorted((r for r in result["probabilistic_rows"] if r["case"] == case),
+                      key=lambda r: r["nnz"])
+        ax.plot([r["nnz"] for r in rows], [r["seconds"] for r in rows], marker="s",
+                linestyle="--", color=colors.get(case), label=f"{case} (probabilistic)")
     fb = sorted((r for r in result["rows"] if r["case"] == "dcsg forward + backward"),
                 key=lambda r: r["nnz"])
     if len(fb) >= 2:  # a line of slope 1 through the first D-CSG point: linear growth
@@ -360,7 +368,7 @@ def _b3_figure(result: dict[str, Any], out: Path) -> str:
     ax.set_xlabel("incidences (nnz)")
     ax.set_ylabel("seconds per solve (batch 1)")
     ax.set_title(f"B3, k = {result['settings'].get('k', '?')}")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))  # beside the lines
     _save(plt, fig, out, "performance_b3.png")
     return "figures/performance_b3.png"
 
