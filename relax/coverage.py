@@ -760,9 +760,6 @@ class ProbabilisticCoverage(_TargetProducts):
             products = self._row_products(x)
             flat = x.reshape(rows, n)
             if not products.has_zero_factor(flat):
-                if rows == 1:
-                    gains, one_vjp = products.gains_vjp(flat[0])
-                    return gains.reshape(shape), lambda v: one_vjp(v.reshape(n)).reshape(shape)
                 parts = [products.gains_vjp(row) for row in flat]
 
                 def vjp(v: torch.Tensor) -> torch.Tensor:

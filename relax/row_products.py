@@ -37,16 +37,20 @@ __all__ = ["RowProducts"]
 
 
 class _Layout:
-    """One ordering of the entries as CSR index arrays (int32 for the kernels; the
-    gathered side also as int64 for ``index_select``)."""
+    """One ordering of the entries as CSR index arrays, and for each entry the element
+    whose ``x`` it reads (``gather``; by default the column indices themselves, as when
+    rows are targets). int32 while the entries fit: the CSR kernels take them as they
+    are, and ``index_select`` reads them as fast as int64 (measured at 10^6 entries)."""
 
-    def __init__(self, rows: np.ndarray, cols: np.ndarray, gather: np.ndarray,
-                 num_rows: int, device: torch.device) -> None:
+    def __init__(self, rows: np.ndarray, cols: np.ndarray, num_rows: int,
+                 device: torch.device, gather: np.ndarray | None = None) -> None:
+        index = np.int32 if cols.size < 2**31 - 1 else np.int64
         counts = np.bincount(rows, minlength=num_rows)
         crow = np.concatenate([[0], np.cumsum(counts)])
-        self.crow = torch.from_numpy(crow.astype(np.int32)).to(device)
-        self.col = torch.from_numpy(cols.astype(np.int32)).to(device)
-        self.gather = torch.from_numpy(gather.astype(np.int64)).to(device)
+        self.crow = torch.from_numpy(crow.astype(index)).to(device)
+        self.col = torch.from_numpy(cols.astype(index)).to(device)
+        self.gather = (self.col if gather is None else
+                       torch.from_numpy(gather.astype(index)).to(device))
 
 
 class RowProducts:
@@ -63,11 +67,11 @@ class RowProducts:
         self.n, self.m = n, m
         by_target = np.lexsort((elements, targets))
         by_element = np.lexsort((targets, elements))
-        # Rows by target gather x at each entry's element; rows by element at their own.
-        self._t = _Layout(targets[by_target], elements[by_target], elements[by_target], m,
-                          device)
-        self._e = _Layout(elements[by_element], targets[by_element], elements[by_element], n,
-                          device)
+        # Rows by target gather x at each entry's element (their columns); rows by
+        # element at their own.
+        self._t = _Layout(targets[by_target], elements[by_target], m, device)
+        self._e = _Layout(elements[by_element], targets[by_element], n, device,
+                          gather=elements[by_element])
         p = torch.from_numpy(probs)
         a = torch.from_numpy(weights[targets])
         self._neg_p_t = (-p[by_target]).to(device=device, dtype=dtype)

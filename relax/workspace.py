@@ -56,20 +56,21 @@ def occurrences(index: torch.Tensor, size: int) -> torch.Tensor:
     elsewhere a fresh zero tensor (a fill costs little on a GPU). A sort-based
     ``torch.unique`` measured 2 to 4x slower than a full-size count at 10^5 indices.
     """
-    if index.device.type != "cpu":
+    on_cpu = index.device.type == "cpu"
+    if on_cpu:
+        buffers: dict[tuple[Any, ...], torch.Tensor] = _local.__dict__.setdefault(
+            "buffers", {})
+        counts = buffers.get(("occurrences", "zeros"))
+        if counts is None or counts.numel() < size:
+            counts = buffers[("occurrences", "zeros")] = torch.zeros(size, dtype=torch.int32)
+    else:
         counts = torch.zeros(size, dtype=torch.int32, device=index.device)
-        counts.index_add_(0, index, torch.ones_like(index, dtype=torch.int32))
-        return torch.index_select(counts, 0, index)
-    buffers: dict[tuple[Any, ...], torch.Tensor] = _local.__dict__.setdefault(
-        "buffers", {})
-    counts = buffers.get(("occurrences", "zeros"))
-    if counts is None or counts.numel() < size:
-        counts = buffers[("occurrences", "zeros")] = torch.zeros(size, dtype=torch.int32)
     try:
         counts.index_add_(0, index, torch.ones_like(index, dtype=torch.int32))
         return torch.index_select(counts, 0, index)
     finally:
-        counts.index_fill_(0, index, 0)  # the buffer is all zeros between calls
+        if on_cpu:
+            counts.index_fill_(0, index, 0)  # the buffer is all zeros between calls
 
 
 def clear() -> None:
