@@ -367,7 +367,8 @@ def bench_b2(sizes: Sizes, echo: Echo) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------- B3
 B3_CASES = ("csg", "csg full re-evaluation", "csg lazy", "dcsg forward",
-            "dcsg forward + backward", "sparse products of dcsg alone")
+            "dcsg forward + backward", "dcsg torch path forward + backward",
+            "sparse products of dcsg alone")
 
 
 def _b3_solver(case: str, problem: Any) -> Any:
@@ -379,6 +380,8 @@ def _b3_solver(case: str, problem: Any) -> Any:
         return make("csg", problem, incremental=False)
     if case == "csg lazy":
         return make("csg", problem, lazy=True)
+    if case.startswith("dcsg torch path"):
+        return make("dcsg", problem, seed=0, fused=False).eval()
     return make("dcsg", problem, seed=0).eval()
 
 
@@ -482,7 +485,7 @@ def _b3_case(case: str, problem: Any, w: torch.Tensor, probe: torch.Tensor
     if case == "sparse products of dcsg alone":
         return _sparse_products_alone(problem)
     solver = _b3_solver(case, problem)
-    if case == "dcsg forward + backward":
+    if case.endswith("forward + backward"):
         return _timed_forward_backward(solver, w, probe)
     return _timed_forward(solver, w)
 
@@ -579,7 +582,8 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
         largest = (n, m, nnz) == sizes.b3_sizes[-1]
         for case in B3_CASES:
             memory: dict[str, Any] = {}
-            profiled = largest and case == "dcsg forward + backward"
+            # The compiled path is one call to torch.profiler: the torch path is profiled.
+            profiled = largest and case == "dcsg torch path forward + backward"
             if sizes.memory_all_cases or profiled:
                 echo(f"  B3 n={n}: peak memory of {case!r} in a subprocess"
                      + (", then its profile" if profiled else ""))
@@ -607,8 +611,11 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
     r_csg = _ratio(fb, last["seconds"]["csg"])
     r_full = _ratio(fb, last["seconds"]["csg full re-evaluation"])
     floor = _ratio(last["seconds"]["sparse products of dcsg alone"], last["seconds"]["csg"])
+    torch_path = _ratio(last["seconds"]["dcsg torch path forward + backward"],
+                        last["seconds"]["csg"])
     targets.append(_target(f"D-CSG forward + backward <= 5x CSG (n = {last['n']}, incremental "
-                           f"CSG; D-CSG's sparse products alone: {_fmt(floor)}x)", r_csg,
+                           f"CSG; D-CSG's torch path: {_fmt(torch_path)}x, its sparse "
+                           f"products alone: {_fmt(floor)}x)", r_csg,
                            r_csg is not None and r_csg <= 5))
     targets.append(_target(f"D-CSG forward + backward <= 5x CSG (n = {last['n']}, CSG "
                            f"re-evaluating every gain)", r_full,
@@ -646,7 +653,7 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
         "sizes": per_size,
         "scaling_exponent": scaling,
         "affine_fit": affine,
-        "dcsg_profile": {"n": per_size[-1]["n"], "case": "dcsg forward + backward",
+        "dcsg_profile": {"n": per_size[-1]["n"], "case": "dcsg torch path forward + backward",
                          "top_ops": profile},
         "probabilistic_rows": probabilistic,
         "targets": targets,
@@ -658,18 +665,22 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
             "kernel's peak-RSS mark (Linux clear_refs) and runs the case once; peak_rss_mib "
             "is the whole process's peak during the case (Python, torch, the instance "
             "included), extra_rss_mib that peak minus the RSS just before the case.",
+            "'dcsg forward' and 'dcsg forward + backward' run the default solver: on CPU "
+            "the compiled kernels of solvers.dcsg_fused (numba; per step only the moved, "
+            "re-evaluated and supported coordinates' entries are touched). 'dcsg torch "
+            "path' is the same solver with fused=False: four sparse products per step.",
             "'sparse products of dcsg alone': the 4 k sparse matrix-vector products of "
-            "D-CSG's batch-1 closed form (2 per step forward, 2 backward) and nothing else, "
-            "the floor of that form; dcsg_step_changes: per D-CSG step, the coordinates "
+            "the torch path's batch-1 closed form (2 per step forward, 2 backward) and "
+            "nothing else, the floor of that form; dcsg_step_changes: per D-CSG step, the coordinates "
             "whose factor 1 - s_i changes, those with a non-zero softmax probability (the "
             "backward's cotangent lives there) and the share of targets each covers: "
             "what an update restricted to them would still have to touch. 'restricted "
             "gains update': that share of random targets' entries added into the gains "
             "(expand + index_add), against 'whole gains product', one CSR product over "
             "every incidence; each the median of 20 interleaved rounds.",
-            "The profile: torch.profiler over one D-CSG forward + backward at the largest "
-            "size (in the memory subprocess, after its measured run), operations by self "
-            "CPU time (the profiler's overhead inflates small ops; _UnrolledDCSG's self "
+            "The profile: torch.profiler over one torch-path D-CSG forward + backward at "
+            "the largest size (in the memory subprocess, after its measured run), "
+            "operations by self CPU time (the profiler's overhead inflates small ops; _UnrolledDCSG's self "
             "time is the Python of its steps).",
             "scaling_exponent: log(time ratio) / log(nnz ratio) between the two sizes; "
             "affine_fit: the line through both sizes, fixed seconds per solve plus "
@@ -998,8 +1009,8 @@ def _b3_tables(result: dict[str, Any]) -> list[tuple[list[str], list[list[Any]]]
                          r["backward_seconds"], r["ratio_to_csg"]] for r in probabilistic]))
     profile = result.get("dcsg_profile")
     if profile and profile.get("top_ops"):
-        tables.append(([f"op (D-CSG forward + backward, n = {profile['n']})", "calls",
-                        "self CPU (ms)", "share"],
+        case = profile.get("case", "dcsg forward + backward")
+        tables.append(([f"op ({case}, n = {profile['n']})", "calls", "self CPU (ms)", "share"],
                        [[e["op"], e["calls"], e["self_ms"], e["share"]]
                         for e in profile["top_ops"]]))
     return tables

@@ -662,6 +662,29 @@ class WeightedCoverage(_TargetProducts):
 
         return gains, vjp
 
+    def coverage_layout(self) -> Any:
+        """The CSR arrays of the fused D-CSG kernels (:class:`solvers.dcsg_fused.CoverageLayout`):
+        both groupings of the incidence over the covered targets, their weights and the
+        singleton gains. Built once (O(nnz)) and cached."""
+        if "coverage_layout" not in self._lazy:
+            from solvers.dcsg_fused import CoverageLayout
+
+            segments = self._segments
+            covered = segments.covered.numpy()
+            by_t, by_e = segments.by_target(), segments.by_element()
+            weights = self._weights.numpy()[covered].astype(np.float64)
+            t_ptr = np.concatenate([[0], np.cumsum(by_t.count.numpy()[covered])])
+            e_ptr = np.concatenate([[0], np.cumsum(by_e.count.numpy())])
+            e_tgt = segments.positions(by_e.index).numpy()
+            owner = np.repeat(np.arange(self._n), by_e.count.numpy())
+            singleton = np.bincount(owner, weights=weights[e_tgt], minlength=self._n)
+            self._lazy["coverage_layout"] = CoverageLayout(
+                e_ptr=e_ptr.astype(np.int64), e_tgt=np.ascontiguousarray(e_tgt, np.int64),
+                t_ptr=t_ptr.astype(np.int64),
+                t_el=np.ascontiguousarray(by_t.index.numpy(), np.int64),
+                weights=weights, singleton=np.ascontiguousarray(singleton, np.float64))
+        return self._lazy["coverage_layout"]
+
     def block_rows(self, like: torch.Tensor) -> int | None:
         """On CPU, blocks of about ``block_operand_entries`` ``(m' + n) x rows`` entries
         (the per-step ``(targets, rows)`` and ``(elements, rows)`` operands of the sparse

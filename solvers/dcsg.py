@@ -38,6 +38,7 @@ import torch
 
 from relax.denormals import flush_denormals
 from relax.validation import check_real
+from solvers import dcsg_fused
 from solvers.base import Solver
 from solvers.problem import Problem
 from solvers.registry import register
@@ -64,6 +65,10 @@ class DifferentiableCSG(Solver):
         hard: straight-through estimator: each step's choice is one-hot (0/1 output)
             in the forward pass, the softmax's gradient in the backward pass.
         seed: an int seed or a ``torch.Generator`` for the noise.
+        fused: the compiled kernels of :mod:`solvers.dcsg_fused` (weighted coverage on
+            CPU, row by row: only what each step changes is touched). ``None`` (default)
+            uses them where they apply, ``False`` never (the torch path), ``True``
+            requires them (``ValueError`` where they do not apply).
     """
 
     name = "dcsg"
@@ -76,10 +81,13 @@ class DifferentiableCSG(Solver):
         noise: bool | None = None
         hard: bool = False
         seed: int | torch.Generator | None = None
+        fused: bool | None = None
 
         def validate(self) -> None:
             """``tau`` must be a finite positive number."""
             check_real(self.tau, "tau", minimum=0.0, strict=True)
+            if self.fused is not None and not isinstance(self.fused, bool):
+                raise TypeError(f"fused: expected True, False or None, got {self.fused!r}")
 
     def _use_noise(self) -> bool:
         return self.training if self.options.noise is None else self.options.noise
@@ -91,10 +99,27 @@ class DifferentiableCSG(Solver):
             # Sampled gains differ from call to call: a hand-written backward would have
             # to re-draw them, so the graph is recorded instead.
             return unroll(self.problem, w, self.options.tau, self.options.hard, noise)
+        if self._fused(w):
+            if not (w.requires_grad and torch.is_grad_enabled()):
+                with torch.no_grad():
+                    return _fused_rows(self.problem, w, self.options.tau, self.options.hard,
+                                       noise)[0]
+            return _FusedDCSG.apply(w, self.problem, self.options.tau, self.options.hard,
+                                    noise)
         if not (w.requires_grad and torch.is_grad_enabled()):
             with torch.no_grad(), flush_denormals():
                 return _forward(self.problem, w, self.options.tau, self.options.hard, noise)[0]
         return _UnrolledDCSG.apply(w, self.problem, self.options.tau, self.options.hard, noise)
+
+    def _fused(self, w: torch.Tensor) -> bool:
+        """Whether this call runs the compiled kernels (see the ``fused`` option)."""
+        wanted = self.options.fused
+        if wanted is False:
+            return False
+        why = fused_obstacle(self.problem, w)
+        if why is not None and wanted:
+            raise ValueError(f"fused: the compiled D-CSG kernels do not apply here: {why}")
+        return why is None
 
     def _noise(self, w: torch.Tensor) -> list[torch.Tensor]:
         """Gumbel noise for each step's logits ``(..., n + 1)``, drawn up front."""
@@ -260,3 +285,67 @@ class _UnrolledDCSG(torch.autograd.Function):
                                                 tau) for part, tape in tapes]
                                ).reshape(w.shape)
         return gw, None, None, None, None
+
+
+def fused_obstacle(problem: Problem, w: torch.Tensor) -> str | None:
+    """Why the compiled kernels cannot run D-CSG on ``w`` (``None``: they can)."""
+    if not dcsg_fused.available():
+        return "numba is not installed"
+    if not hasattr(problem.f, "coverage_layout"):
+        return f"{type(problem.f).__name__} has no coverage layout (weighted coverage has)"
+    if w.device.type != "cpu":
+        return f"w is on {w.device} (the kernels run on CPU)"
+    if w.dtype not in dcsg_fused.DTYPES:
+        return f"w has dtype {w.dtype} (float32 or float64 expected)"
+    return None
+
+
+def _fused_rows(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
+                noise: list[torch.Tensor] | None) -> tuple[torch.Tensor, list[Any]]:
+    """D-CSG through the compiled kernels, row by row: ``s_k`` and the rows' tapes."""
+    layout = problem.f.coverage_layout()
+    n, k = w.shape[-1], problem.budget
+    flat = w.detach().reshape(-1, n)
+    if flat.shape[0] == 0:
+        return torch.zeros_like(w), []
+    steps = None if noise is None else torch.stack(noise, dim=-2).reshape(-1, k, n + 1)
+    rows, tapes = [], []
+    for r in range(flat.shape[0]):
+        s, tape = dcsg_fused.fused_forward(layout, flat[r], problem.lam, k, tau, hard,
+                                           None if steps is None else steps[r])
+        rows.append(s)
+        tapes.append(tape)
+    return torch.stack(rows).reshape(w.shape), tapes
+
+
+class _FusedDCSG(torch.autograd.Function):
+    """D-CSG by the compiled kernels, forward and backward (:mod:`solvers.dcsg_fused`);
+    a double backward replays the recorded path :func:`unroll`, as
+    :class:`_UnrolledDCSG` does."""
+
+    @staticmethod
+    def forward(ctx: Any, w: torch.Tensor, problem: Problem, tau: float, hard: bool,
+                noise: list[torch.Tensor] | None) -> torch.Tensor:
+        s, ctx.tapes = _fused_rows(problem, w, tau, hard, noise)
+        ctx.problem, ctx.tau, ctx.hard, ctx.noise = problem, tau, hard, noise
+        ctx.save_for_backward(w)
+        return s
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        (w,) = ctx.saved_tensors
+        problem, tau, hard = ctx.problem, ctx.tau, ctx.hard
+        if torch.is_grad_enabled():  # create_graph=True: replay the recorded path
+            with torch.enable_grad():
+                x = unroll(problem, w, tau, hard, ctx.noise)
+                (gw,) = torch.autograd.grad(x, w, grad, create_graph=True)
+            return gw, None, None, None, None
+        layout = problem.f.coverage_layout()
+        n = w.shape[-1]
+        flat_w, flat_grad = w.reshape(-1, n), grad.reshape(-1, n)
+        if not ctx.tapes:
+            return torch.zeros_like(w), None, None, None, None
+        gw = torch.stack([dcsg_fused.fused_backward(layout, flat_w[r], problem.lam, tau, hard,
+                                                    tape, flat_grad[r])
+                          for r, tape in enumerate(ctx.tapes)])
+        return gw.reshape(w.shape), None, None, None, None

@@ -364,13 +364,15 @@ def test_fused_dcsg_equals_the_recorded_unroll(kind, hard, noise):
 
 
 def _check_fused_against_unroll(problem: Problem, W: torch.Tensor, tau: float, hard: bool,
-                                noise: bool, rng: np.random.Generator) -> None:
-    """The hand-differentiated D-CSG against the recorded :func:`unroll`: values and
-    gradients along a random probe."""
-    solver = make("dcsg", problem, tau=tau, hard=hard, noise=noise, seed=3)
+                                noise: bool, rng: np.random.Generator,
+                                compiled: bool = False) -> None:
+    """The hand-differentiated D-CSG (``compiled``: the kernels of solvers.dcsg_fused)
+    against the recorded :func:`unroll`: values and gradients along a random probe."""
+    solver = make("dcsg", problem, tau=tau, hard=hard, noise=noise, seed=3, fused=compiled)
     w = W.clone().requires_grad_()
     x = solver(w)
-    assert x.grad_fn is not None and "UnrolledDCSG" in type(x.grad_fn).__name__
+    path = "FusedDCSG" if compiled else "UnrolledDCSG"
+    assert x.grad_fn is not None and path in type(x.grad_fn).__name__
     # A solver seeded alike draws the same noise as the call above.
     solver_ref = make("dcsg", problem, tau=tau, hard=hard, noise=noise, seed=3)
     w_ref = W.clone().requires_grad_()

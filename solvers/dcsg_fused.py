@@ -1,0 +1,351 @@
+"""Fused D-CSG for weighted coverage on CPU: each row's ``k`` steps, forward and
+backward, in one compiled loop (numba) that touches only what a step changes.
+
+The torch path (:mod:`solvers.dcsg`) pays four sparse products over every incidence per
+step. Three facts about D-CSG on coverage let a step skip most of them, with the same
+result to rounding:
+
+* **The factors move rarely.** ``P_u = prod_{i covers u} (1 - s_i)`` changes only at
+  targets of coordinates whose factor ``1 - s_i`` changes in the working dtype, so
+  ``a_u P_u`` is updated in place by the ratio ``(1 - s_i') / (1 - s_i)`` over their
+  entries, each overwritten value logged for the backward (an undo log).
+* **Gains only fall** (``P`` never grows, ``a >= 0``). A gain evaluated at an earlier
+  step bounds today's from above. With ``p_j <= exp(z_j - max z)``, a coordinate whose
+  bounded logit lies more than ``-log(tiny)`` below the largest exact logit has ``p_j``
+  under the dtype's smallest normal, which D-CSG flushes to 0 (:mod:`relax.denormals`).
+  Only the others are re-evaluated (``gains_j = sum_{u in T_j} a_u P_u``): lazy greedy's
+  bound applied to the relaxed step (Minoux 1978).
+* **The backward needs few coordinates.** A step's cotangent lives on its softmax
+  support, and the gradient with respect to ``s`` before step ``t`` is read later only on
+  the supports of the steps before ``t``: its vector-Jacobian product is evaluated there.
+
+Per step the kernels cost ``O(n)`` plus the entries of the moved, re-evaluated and
+supported coordinates. Sums are float64; ``s``, ``1 - s`` and ``p`` are rounded to the
+working dtype as the torch path keeps them. The stop branch, Gumbel noise, ``hard``
+(straight-through) and exact ones (``s_i = 1``: leave-one-out products taken explicitly)
+follow :func:`solvers.dcsg._step_in_place` and :func:`solvers.dcsg._backward_block`.
+
+Reference: the seed's D-CSG; M. Minoux, "Accelerated greedy algorithms for maximizing
+submodular set functions", 1978 (the lazy bound).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency; the torch path remains
+    numba = None
+
+__all__ = ["CoverageLayout", "FusedTape", "available", "fused_backward", "fused_forward"]
+
+DTYPES = (torch.float32, torch.float64)
+
+
+def available() -> bool:
+    """Whether the compiled kernels can run (numba importable)."""
+    return numba is not None
+
+
+@dataclass(frozen=True)
+class CoverageLayout:
+    """Weighted coverage as CSR arrays over its ``m'`` covered targets.
+
+    ``e_tgt[e_ptr[j]:e_ptr[j + 1]]`` are the targets of element ``j``,
+    ``t_el[t_ptr[u]:t_ptr[u + 1]]`` the elements of target ``u``, ``weights`` the ``a_u``,
+    ``singleton`` the gains at ``s = 0``.
+    """
+
+    e_ptr: np.ndarray  # (n + 1,) int64
+    e_tgt: np.ndarray  # (nnz,) int64
+    t_ptr: np.ndarray  # (m' + 1,) int64
+    t_el: np.ndarray  # (nnz,) int64
+    weights: np.ndarray  # (m',) float64
+    singleton: np.ndarray  # (n,) float64
+
+
+@dataclass
+class FusedTape:
+    """What one row's backward needs: the per-step ``1 - s`` and softmax, the choices,
+    the undo log of ``a P`` and its value after the last step."""
+
+    rests: np.ndarray  # (k, n) working dtype: 1 - s before each step
+    probs: np.ndarray  # (k, n + 1) working dtype: the softmax, stop last
+    choice: np.ndarray  # (k,) int64: the argmax of each step's softmax (n: stop)
+    moved: np.ndarray  # (M,) int64: the coordinates whose factor moved, step by step
+    moved_end: np.ndarray  # (k,) int64: end of each step's coordinates in ``moved``
+    log_value: np.ndarray  # (L,) working dtype: a P over their entries before each moved them
+    weighted_miss: np.ndarray  # (m',) working dtype: a P after the last step
+
+
+if numba is not None:
+    _jit = numba.njit(cache=True, nogil=True)
+    # Sums may be reordered (vectorized gathers); nothing else is relaxed.
+    _jit_sums = numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+
+    @_jit_sums
+    def _gain(j: int, e_ptr: Any, e_tgt: Any, weighted_miss: Any) -> float:
+        acc = 0.0
+        for q in range(e_ptr[j], e_ptr[j + 1]):
+            acc += weighted_miss[e_tgt[q]]
+        return acc
+
+    @_jit
+    def _forward_kernel(e_ptr: Any, e_tgt: Any, weights: Any, singleton: Any, penalty: Any,
+                        noise: Any, has_noise: bool, tau: float, hard: bool, tiny: float,
+                        s: Any, rests: Any, probs: Any, choice: Any) -> Any:
+        n = s.shape[0]
+        k = rests.shape[0]
+        cut = math.log(tiny)
+        # a_u P_u (P = 1 at s = 0) in the working dtype, as the torch path keeps P: the
+        # gathers' random reads cost by footprint (float32 halves it).
+        weighted_miss = weights.astype(s.dtype)
+        gains = singleton.copy()  # upper bounds; exact where re-evaluated
+        logits = np.empty(n, np.float64)  # bounded logits (exact where re-evaluated)
+        candidates = np.empty(n, np.int64)
+        expo = np.empty(n, np.float64)
+        # The undo log: per step, the coordinates whose factor moved (in order), and for
+        # each the values of a P over its entries before it moved them.
+        moved = np.empty(max(16, n), np.int64)
+        moved_end = np.zeros(k, np.int64)
+        log_value = np.empty(max(64, e_tgt.shape[0]), s.dtype)
+        count_moved = 0
+        rest_buf = np.empty(1, s.dtype)  # rounds 1 - s to the working dtype
+        pos = 0
+        for t in range(k):
+            stop = noise[t, n] / tau if has_noise else 0.0
+            best = -np.inf
+            top = -1
+            for j in range(n):
+                rests[t, j] = 1.0 - s[j]
+                z = gains[j] - penalty[j] * rests[t, j]
+                if has_noise:
+                    z += noise[t, j]
+                z /= tau
+                logits[j] = z
+                if z > best:
+                    best = z
+                    top = j
+            # An exact logit bounds the maximum from below; every bound under it by more
+            # than -cut has p = 0, and the remaining ones are re-evaluated.
+            high = stop
+            if top >= 0:
+                gains[top] = _gain(top, e_ptr, e_tgt, weighted_miss)
+                z = gains[top] - penalty[top] * rests[t, top]
+                if has_noise:
+                    z += noise[t, top]
+                logits[top] = z / tau
+                high = max(high, logits[top])
+            count = 0
+            for j in range(n):
+                if logits[j] - high >= cut:
+                    candidates[count] = j
+                    count += 1
+            # Re-evaluate them, the bound checked again against the raised maximum: the
+            # skipped ones (p = 0 too) leave the list.
+            kept = 0
+            for c in range(count):
+                j = candidates[c]
+                if logits[j] - high < cut:
+                    continue
+                if j != top:
+                    gains[j] = _gain(j, e_ptr, e_tgt, weighted_miss)
+                    z = gains[j] - penalty[j] * rests[t, j]
+                    if has_noise:
+                        z += noise[t, j]
+                    logits[j] = z / tau
+                    high = max(high, logits[j])
+                candidates[kept] = j
+                kept += 1
+            count = kept
+            # The softmax over the candidates and the stop logit; the rest are 0.
+            total = math.exp(stop - high)
+            for c in range(count):
+                d = logits[candidates[c]] - high
+                e = math.exp(d) if d >= cut else 0.0
+                expo[c] = e if e >= tiny else 0.0
+                total += expo[c]
+            p_stop = math.exp(stop - high) / total
+            probs[t, n] = p_stop if p_stop >= tiny else 0.0
+            best_p = probs[t, n]
+            choice[t] = n
+            support = 0
+            for c in range(count):
+                j = candidates[c]
+                p = expo[c] / total
+                if p < tiny:
+                    continue
+                probs[t, j] = p
+                # argmax with torch's ties (the lowest index; the stop logit is last)
+                if probs[t, j] > best_p or (probs[t, j] == best_p and choice[t] == n):
+                    best_p = probs[t, j]
+                    choice[t] = j
+                candidates[support] = j
+                support += 1
+            if hard:
+                support = 0
+                if choice[t] < n:
+                    candidates[0] = choice[t]
+                    support = 1
+            # s' = s + q (1 - s); factors that moved update a P over their targets.
+            for c in range(support):
+                j = candidates[c]
+                old = rests[t, j]
+                q = 1.0 if hard else probs[t, j]
+                s[j] = s[j] + q * old
+                rest_buf[0] = 1.0 - s[j]
+                new = rest_buf[0]
+                if new == old:
+                    continue
+                ratio = new / old  # old > 0: a factor at 0 cannot move
+                begin = e_ptr[j]
+                width = e_ptr[j + 1] - begin
+                if pos + width > log_value.shape[0]:
+                    grown = np.empty(max(pos + width, 2 * log_value.shape[0]), s.dtype)
+                    grown[:pos] = log_value[:pos]
+                    log_value = grown
+                if count_moved == moved.shape[0]:
+                    grown_moved = np.empty(2 * count_moved, np.int64)
+                    grown_moved[:count_moved] = moved
+                    moved = grown_moved
+                moved[count_moved] = j
+                count_moved += 1
+                for e in range(width):
+                    u = e_tgt[begin + e]
+                    log_value[pos + e] = weighted_miss[u]
+                    weighted_miss[u] *= ratio
+                pos += width
+            moved_end[t] = count_moved
+        return moved[:count_moved], moved_end, log_value[:pos], weighted_miss
+
+    @_jit_sums
+    def _backward_kernel(e_ptr: Any, e_tgt: Any, t_ptr: Any, t_el: Any, weights: Any,
+                         penalty: Any, lam2: float, tau: float, hard: bool, rests: Any,
+                         probs: Any, choice: Any, moved: Any, moved_end: Any,
+                         log_value: Any, final_miss: Any, grad: Any) -> Any:
+        k, n = rests.shape
+        m = weights.shape[0]
+        # dP and a P in the working dtype: their random reads are the backward's cost, and
+        # it grows with their footprint (measured: float64 pairs in one array 10% slower,
+        # with a step tag 75% slower, at 10^5 targets).
+        weighted_miss = final_miss.copy()
+        dmiss = np.zeros(m, rests.dtype)
+        gs = grad.copy()  # the cotangent of s after the step being undone
+        gw = np.zeros(n, np.float64)
+        dz = np.zeros(n, np.float64)
+        # V_t = coordinates in the softmax support of some step before t: the only ones
+        # whose cotangent is read again. first[j] = the first step with p_j > 0.
+        first = np.full(n, k, np.int64)
+        for t in range(k):
+            for j in range(n):
+                if first[j] == k and probs[t, j] > 0:
+                    first[j] = t
+        order = np.argsort(first, kind="mergesort")
+        reach = np.zeros(k + 1, np.int64)  # |V_t|
+        for j in range(n):
+            if first[j] < k:
+                reach[first[j] + 1] += 1
+        for t in range(k):
+            reach[t + 1] += reach[t]
+        support = np.empty(n, np.int64)
+        pos = log_value.shape[0]
+        for t in range(k - 1, -1, -1):
+            start = moved_end[t - 1] if t > 0 else 0
+            for c in range(moved_end[t] - 1, start - 1, -1):  # a P as it was at step t
+                j = moved[c]
+                pos -= e_ptr[j + 1] - e_ptr[j]
+                for e in range(e_ptr[j + 1] - e_ptr[j]):
+                    weighted_miss[e_tgt[e_ptr[j] + e]] = log_value[pos + e]
+            count = 0
+            dot = 0.0
+            for c in range(reach[t + 1]):
+                j = order[c]
+                if probs[t, j] > 0:
+                    support[count] = j
+                    count += 1
+                    dot += probs[t, j] * (gs[j] * rests[t, j])
+            # dz = p (dq - <p, dq>) / tau with dq = gs (1 - s); dP_u = sum_{j covers u} dz_j
+            for c in range(count):
+                j = support[c]
+                dz[j] = probs[t, j] * (gs[j] * rests[t, j] - dot) / tau
+                for q in range(e_ptr[j], e_ptr[j + 1]):
+                    dmiss[e_tgt[q]] += dz[j]
+            # gs' = gs (1 - q) + vjp_gains(dz) + 2 lam w dz on V_t, with
+            # vjp_l = -sum_{u in T_l} a_u dP_u prod_{i != l covers u} (1 - s_i).
+            for c in range(reach[t]):
+                j = order[c]
+                rest = rests[t, j]
+                acc = 0.0
+                if rest > 0:
+                    for q in range(e_ptr[j], e_ptr[j + 1]):
+                        u = e_tgt[q]
+                        acc += dmiss[u] * weighted_miss[u]
+                    acc /= rest
+                else:
+                    for q in range(e_ptr[j], e_ptr[j + 1]):
+                        u = e_tgt[q]
+                        if dmiss[u] == 0:
+                            continue
+                        others = weights[u]
+                        for r in range(t_ptr[u], t_ptr[u + 1]):
+                            if t_el[r] != j:
+                                others *= rests[t, t_el[r]]
+                        acc += dmiss[u] * others
+                q_j = (1.0 if choice[t] == j else 0.0) if hard else probs[t, j]
+                gs[j] = gs[j] - gs[j] * q_j - acc + penalty[j] * dz[j]
+            for c in range(count):
+                j = support[c]
+                gw[j] -= lam2 * dz[j] * rests[t, j]
+                dz[j] = 0.0
+                for q in range(e_ptr[j], e_ptr[j + 1]):
+                    dmiss[e_tgt[q]] = 0.0
+        return gw
+
+
+def _check(w: torch.Tensor) -> None:
+    if w.device.type != "cpu" or w.dtype not in DTYPES:
+        raise ValueError(f"w: the fused kernels need a float32 or float64 CPU tensor, got "
+                         f"{w.dtype} on {w.device}")
+
+
+def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, tau: float,
+                  hard: bool, noise: torch.Tensor | None) -> tuple[torch.Tensor, FusedTape]:
+    """D-CSG's ``s_k`` for one row ``w`` (shape ``(n,)``) and its tape.
+
+    ``noise``: ``(k, n + 1)`` Gumbel noise of the steps' logits, or ``None``.
+    """
+    _check(w)
+    n = w.shape[-1]
+    dtype = w.dtype
+    np_dtype = np.float32 if dtype == torch.float32 else np.float64
+    penalty = (2.0 * lam) * w.detach().to(torch.float64).numpy()
+    s = np.zeros(n, np_dtype)
+    rests = np.empty((k, n), np_dtype)
+    probs = np.zeros((k, n + 1), np_dtype)
+    choice = np.empty(k, np.int64)
+    noise_np = (np.zeros((0, 0)) if noise is None
+                else noise.detach().to(torch.float64).numpy())
+    tiny = float(torch.finfo(dtype).tiny)
+    moved, moved_end, log_value, miss = _forward_kernel(
+        layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, penalty, noise_np,
+        noise is not None, float(tau), bool(hard), tiny, s, rests, probs, choice)
+    tape = FusedTape(rests, probs, choice, moved, moved_end, log_value, miss)
+    return torch.from_numpy(s), tape
+
+
+def fused_backward(layout: CoverageLayout, w: torch.Tensor, lam: float, tau: float,
+                   hard: bool, tape: FusedTape, grad: torch.Tensor) -> torch.Tensor:
+    """The gradient with respect to one row ``w`` given the cotangent ``grad`` of ``s_k``."""
+    penalty = (2.0 * lam) * w.detach().to(torch.float64).numpy()
+    gw = _backward_kernel(
+        layout.e_ptr, layout.e_tgt, layout.t_ptr, layout.t_el, layout.weights, penalty,
+        2.0 * lam, float(tau), bool(hard), tape.rests, tape.probs, tape.choice,
+        tape.moved, tape.moved_end, tape.log_value, tape.weighted_miss,
+        grad.detach().to(torch.float64).contiguous().numpy())
+    return torch.from_numpy(gw).to(w.dtype)

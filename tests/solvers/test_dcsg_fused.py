@@ -1,0 +1,199 @@
+"""The compiled D-CSG kernels (solvers.dcsg_fused) against the torch path and the recorded
+unroll: values, gradients, exact ones, noise, hard mode, batches, fallbacks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from test_fast_paths import _check_fused_against_unroll
+
+import relax
+from solvers import Problem, dcsg_fused, make
+from solvers.dcsg import fused_obstacle, unroll
+
+F64 = torch.float64
+pytestmark = pytest.mark.skipif(not dcsg_fused.available(), reason="numba not installed")
+
+
+def _instance(rng: np.random.Generator, n: int, m: int, density: float, k: int,
+              batch: tuple[int, ...] = (3,), lam: float = 0.8
+              ) -> tuple[Problem, torch.Tensor]:
+    f = relax.WeightedCoverage(rng.random((n, m)) < density, rng.uniform(0.5, 1.5, m))
+    single = f.gains(torch.zeros(n, dtype=F64))
+    W = torch.from_numpy(rng.uniform(0.1, 0.9, batch + (n,))) * single
+    return Problem(f, k=k, lam=lam), W
+
+
+@pytest.mark.parametrize(("hard", "noise"), [(False, False), (True, False), (False, True),
+                                             (True, True)])
+def test_fused_kernels_equal_the_recorded_unroll(hard, noise):
+    # tau = 0.05 makes most probabilities underflow (the lazy bound skips coordinates),
+    # 0.7 keeps every coordinate in the support.
+    rng = np.random.default_rng(50)
+    problem, W = _instance(rng, 9, 25, 0.3, 4)
+    for tau in (0.05, 0.7):
+        _check_fused_against_unroll(problem, W, tau, hard, noise, rng, compiled=True)
+
+
+@pytest.mark.parametrize("hard", [False, True])
+@pytest.mark.parametrize("tau", [0.002, 0.05])
+def test_fused_kernels_match_the_torch_path_at_scale(hard, tau):
+    # Many steps on a few hundred elements: the lazy re-evaluation, the undo log and the
+    # restricted backward all engage. float64, so rounding stays far below the tolerance;
+    # at tau = 0.002 logits spread over more than float64's exponent range, so most
+    # probabilities underflow and the lazy bound skips coordinates.
+    rng = np.random.default_rng(51)
+    problem, W = _instance(rng, 300, 900, 0.02, 12, batch=(2,))
+    probe = torch.from_numpy(rng.standard_normal(W.shape))
+    results = []
+    for fused in (True, False):
+        solver = make("dcsg", problem, tau=tau, hard=hard, noise=True, seed=9, fused=fused)
+        w = W.clone().requires_grad_()
+        x = solver(w)
+        (g,) = torch.autograd.grad((x * probe).sum(), w)
+        results.append((x, g))
+    (x, g), (x_ref, g_ref) = results
+    torch.testing.assert_close(x, x_ref, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(g, g_ref, rtol=1e-7, atol=1e-7 * g_ref.abs().max().item())
+    # The same supports: no coordinate with a normal probability is skipped (their
+    # values, down to 1e-300, are far below the tolerance above).
+    assert torch.equal(x > 0, x_ref > 0)
+    assert torch.equal(g != 0, g_ref != 0)
+    assert ((x > 0) & (x < 1e-3)).any() or hard  # a wide support, not a one-hot path
+    assert tau > 0.01 or (x == 0).any()  # and at the small tau, skipped coordinates
+
+
+def test_fused_kernels_gradcheck():
+    rng = np.random.default_rng(52)
+    problem, W = _instance(rng, 8, 20, 0.35, 3, batch=(2,))
+    solver = make("dcsg", problem, tau=0.4, noise=False, fused=True)
+    w = W.clone().requires_grad_()
+    assert torch.autograd.gradcheck(solver, (w,), eps=1e-6, atol=1e-6)
+
+
+def test_fused_kernels_exact_ones():
+    # A tiny temperature rounds the chosen probability to 1: s_i = 1 exactly, so the
+    # backward needs the leave-one-out products at those coordinates.
+    rng = np.random.default_rng(53)
+    problem, W = _instance(rng, 10, 30, 0.3, 5)
+    x = make("dcsg", problem, tau=1e-3, noise=False, fused=True)(W)
+    assert (x == 1).sum() >= 3
+    for tau in (1e-3, 0.02):
+        _check_fused_against_unroll(problem, W, tau, False, False, rng, compiled=True)
+
+
+def test_fused_float32_agrees_with_float64():
+    rng = np.random.default_rng(54)
+    problem, W = _instance(rng, 200, 600, 0.03, 8, batch=(1,))
+    solver = make("dcsg", problem, tau=0.5, noise=False, fused=True)
+    probe = torch.from_numpy(rng.standard_normal(W.shape))
+    out = {}
+    for dtype in (torch.float32, F64):
+        w = W.to(dtype).requires_grad_()
+        x = solver(w)
+        assert x.dtype == dtype
+        (g,) = torch.autograd.grad((x * probe.to(dtype)).sum(), w)
+        out[dtype] = (x.double(), g.double())
+    torch.testing.assert_close(out[torch.float32][0], out[F64][0], rtol=1e-4, atol=1e-4)
+    scale = out[F64][1].abs().max().item()
+    torch.testing.assert_close(out[torch.float32][1], out[F64][1], rtol=1e-3, atol=1e-3 * scale)
+
+
+def test_fused_batches_and_edge_shapes():
+    rng = np.random.default_rng(55)
+    problem, W = _instance(rng, 7, 15, 0.3, 3, batch=(2, 3))
+    solver = make("dcsg", problem, tau=0.3, noise=False, fused=True)
+    x = solver(W)
+    assert x.shape == W.shape
+    rows = torch.stack([solver(W.reshape(-1, 7)[r]) for r in range(6)]).reshape(W.shape)
+    torch.testing.assert_close(x, rows, rtol=0, atol=0)
+    empty = W[:0].clone().requires_grad_()
+    y = solver(empty)
+    assert y.shape == (0, 3, 7)
+    y.sum().backward()
+    assert empty.grad.shape == empty.shape
+
+
+def test_fused_elements_and_targets_without_entries():
+    # Element 0 covers nothing, target 4 is covered by nobody; and a function with no
+    # incidence at all.
+    inc = np.zeros((5, 6), dtype=bool)
+    inc[1, [0, 1]] = inc[2, [1, 2]] = inc[3, [2, 3, 5]] = inc[4, [5]] = True
+    f = relax.WeightedCoverage(inc, np.arange(1.0, 7.0))
+    W = torch.tensor([[0.1, 0.4, 0.3, 0.9, 0.2]], dtype=F64)
+    problem = Problem(f, k=3, lam=0.5)
+    rng = np.random.default_rng(56)
+    _check_fused_against_unroll(problem, W, 0.3, False, False, rng, compiled=True)
+    blank = Problem(relax.WeightedCoverage(np.zeros((4, 3), dtype=bool)), k=2, lam=0.5)
+    _check_fused_against_unroll(blank, W[:, :4], 0.3, True, False, rng, compiled=True)
+
+
+def test_fused_double_backward_replays_the_unroll():
+    rng = np.random.default_rng(57)
+    problem, W = _instance(rng, 6, 14, 0.35, 3, batch=(1,))
+    solver = make("dcsg", problem, tau=0.8, noise=False, fused=True)
+    w = W.clone().requires_grad_()
+    assert torch.autograd.gradgradcheck(solver, (w,), eps=1e-6, atol=1e-5)
+
+
+def test_fused_option_routes_and_rejects():
+    rng = np.random.default_rng(58)
+    problem, W = _instance(rng, 6, 14, 0.35, 3, batch=(1,))
+    w = W.clone().requires_grad_()
+    auto = make("dcsg", problem, noise=False)(w)
+    assert "FusedDCSG" in type(auto.grad_fn).__name__
+    torch_path = make("dcsg", problem, noise=False, fused=False)(w)
+    assert "UnrolledDCSG" in type(torch_path.grad_fn).__name__
+    facility = Problem(relax.FacilityLocation(rng.random((6, 4))), k=2, lam=0.5)
+    with pytest.raises(ValueError, match=r"fused: .*coverage layout"):
+        make("dcsg", facility, fused=True)(W)
+    assert "UnrolledDCSG" in type(make("dcsg", facility, noise=False)(w).grad_fn).__name__
+    with pytest.raises(TypeError, match="fused"):
+        make("dcsg", problem, fused="yes")
+    assert "on meta" in fused_obstacle(problem, torch.empty(6, device="meta"))
+    assert "dtype" in fused_obstacle(problem, torch.zeros(6, dtype=torch.float16))
+
+
+def test_without_numba_the_torch_path_runs(monkeypatch):
+    rng = np.random.default_rng(59)
+    problem, W = _instance(rng, 6, 14, 0.35, 3, batch=(1,))
+    monkeypatch.setattr(dcsg_fused, "numba", None)
+    w = W.clone().requires_grad_()
+    x = make("dcsg", problem, noise=False)(w)
+    assert "UnrolledDCSG" in type(x.grad_fn).__name__
+    with pytest.raises(ValueError, match="numba is not installed"):
+        make("dcsg", problem, fused=True)(W)
+    ref = unroll(problem, W, 0.1, False, None)
+    torch.testing.assert_close(x, ref, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_lazy_bound_keeps_every_normal_probability(dtype):
+    # Each step's softmax support from the kernel against a plain evaluation at the same
+    # point: every gain exact, every probability under the dtype's smallest normal
+    # flushed. A looser skip (or a stale gain) changes the support or the values.
+    rng = np.random.default_rng(60)
+    problem, W = _instance(rng, 300, 900, 0.02, 15, batch=(1,))
+    f, w = problem.f, W[0].to(dtype)
+    tau = 0.002 if dtype == F64 else 0.02
+    _, tape = dcsg_fused.fused_forward(f.coverage_layout(), w, problem.lam, problem.budget,
+                                       tau, False, None)
+    tiny = torch.finfo(dtype).tiny
+    skipped = 0
+    for t in range(problem.budget):
+        rest = torch.from_numpy(tape.rests[t]).double()
+        gains = f.gains(1 - rest)
+        logits = torch.cat([gains - 2 * problem.lam * w.double() * rest,
+                            torch.zeros(1, dtype=F64)]) / tau
+        expo = torch.exp(logits - logits.max())
+        expo = torch.where(expo < tiny, 0.0, expo)
+        p = expo / expo.sum()
+        p = torch.where(p < tiny, 0.0, p)
+        got = torch.from_numpy(tape.probs[t]).double()
+        assert torch.equal(got > 0, p > 0), t
+        # float32: a P is kept in float32, so logits carry ~1e-6 x gains / tau of error
+        rtol = 1e-9 if dtype == F64 else 1e-3
+        torch.testing.assert_close(got, p.to(dtype).double(), rtol=rtol, atol=0)
+        skipped += int((p == 0).sum())
+    assert skipped > problem.budget * 100  # most coordinates were skipped
