@@ -671,8 +671,8 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
             "path' is the same solver with fused=False: four sparse products per step.",
             "'sparse products of dcsg alone': the 4 k sparse matrix-vector products of "
             "the torch path's batch-1 closed form (2 per step forward, 2 backward) and "
-            "nothing else, the floor of that form; dcsg_step_changes: per D-CSG step, the coordinates "
-            "whose factor 1 - s_i changes, those with a non-zero softmax probability (the "
+            "nothing else, the floor of that form; dcsg_step_changes: per D-CSG step, the "
+            "coordinates whose factor 1 - s_i changes, those with a non-zero softmax probability (the "
             "backward's cotangent lives there) and the share of targets each covers: "
             "what an update restricted to them would still have to touch. 'restricted "
             "gains update': that share of random targets' entries added into the gains "
@@ -680,8 +680,8 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
             "every incidence; each the median of 20 interleaved rounds.",
             "The profile: torch.profiler over one torch-path D-CSG forward + backward at "
             "the largest size (in the memory subprocess, after its measured run), "
-            "operations by self CPU time (the profiler's overhead inflates small ops; _UnrolledDCSG's self "
-            "time is the Python of its steps).",
+            "operations by self CPU time (the profiler's overhead inflates small ops; "
+            "_UnrolledDCSG's self time is the Python of its steps).",
             "scaling_exponent: log(time ratio) / log(nnz ratio) between the two sizes; "
             "affine_fit: the line through both sizes, fixed seconds per solve plus "
             "nanoseconds per incidence (a large fixed part makes the exponent sub-linear).",
