@@ -669,15 +669,14 @@ def bench_b3(sizes: Sizes, echo: Echo) -> dict[str, Any]:
             "the compiled kernels of solvers.dcsg_fused (numba; per step only the moved, "
             "re-evaluated and supported coordinates' entries are touched). 'dcsg torch "
             "path' is the same solver with fused=False: four sparse products per step.",
-            "'sparse products of dcsg alone': the 4 k sparse matrix-vector products of "
-            "the torch path's batch-1 closed form (2 per step forward, 2 backward) and "
-            "nothing else, the floor of that form; dcsg_step_changes: per D-CSG step, the "
-            "coordinates whose factor 1 - s_i changes, those with a non-zero softmax "
-            "probability (the backward's cotangent lives there) and the share of targets each covers: "
-            "what an update restricted to them would still have to touch. 'restricted "
-            "gains update': that share of random targets' entries added into the gains "
-            "(expand + index_add), against 'whole gains product', one CSR product over "
-            "every incidence; each the median of 20 interleaved rounds.",
+            "'sparse products of dcsg alone': the 4 k sparse matrix-vector products of the torch "
+            "path's batch-1 closed form (2 per step forward, 2 backward) and nothing else, the "
+            "floor of that form; dcsg_step_changes: per D-CSG step, the coordinates whose factor 1"
+            " - s_i changes, those with a non-zero softmax probability (the backward's cotangent "
+            "lives there) and the share of targets each covers: what an update restricted to them "
+            "would still have to touch. 'restricted gains update': that share of random targets' "
+            "entries added into the gains (expand + index_add), against 'whole gains product', one"
+            " CSR product over every incidence; each the median of 20 interleaved rounds.",
             "The profile: torch.profiler over one torch-path D-CSG forward + backward at "
             "the largest size (in the memory subprocess, after its measured run), "
             "operations by self CPU time (the profiler's overhead inflates small ops; "
