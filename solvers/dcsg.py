@@ -67,8 +67,9 @@ class DifferentiableCSG(Solver):
         seed: an int seed or a ``torch.Generator`` for the noise.
         fused: the compiled kernels of :mod:`solvers.dcsg_fused` (weighted coverage on
             CPU, row by row: only what each step changes is touched). ``None`` (default)
-            uses them where they apply, ``False`` never (the torch path), ``True``
-            requires them (``ValueError`` where they do not apply).
+            uses them where they apply and the batch is small (:func:`fused_max_rows`),
+            ``False`` never (the torch path), ``True`` requires them (``ValueError`` where
+            they do not apply).
     """
 
     name = "dcsg"
@@ -119,6 +120,8 @@ class DifferentiableCSG(Solver):
         why = fused_obstacle(self.problem, w)
         if why is not None and wanted:
             raise ValueError(f"fused: the compiled D-CSG kernels do not apply here: {why}")
+        if why is None and wanted is None:
+            return w[..., 0].numel() <= fused_max_rows(self.problem.f)
         return why is None
 
     def _noise(self, w: torch.Tensor) -> list[torch.Tensor]:
@@ -285,6 +288,17 @@ class _UnrolledDCSG(torch.autograd.Function):
                                                 tau) for part, tape in tapes]
                                ).reshape(w.shape)
         return gw, None, None, None, None
+
+
+def fused_max_rows(f: Any) -> int:
+    """The largest batch that ``fused=None`` sends to the compiled kernels.
+
+    They run row by row at a fixed cost per row, while the torch path's per-step overhead
+    is shared by the rows of a batch. Measured with D-CSG forward + backward (k = 10,
+    float32, 10^4 and 10^5 incidences): compiled 7x and 10x faster at 1 row, 1.5x and 2.6x
+    at 16 rows, 0.9x and 1.9x at 64; so up to 32 rows, or one row per 1,000 incidences.
+    """
+    return max(32, getattr(f, "nnz", 0) // 1000)
 
 
 def fused_obstacle(problem: Problem, w: torch.Tensor) -> str | None:

@@ -10,7 +10,7 @@ from test_fast_paths import _check_fused_against_unroll
 
 import relax
 from solvers import Problem, dcsg_fused, make
-from solvers.dcsg import fused_obstacle, unroll
+from solvers.dcsg import fused_max_rows, fused_obstacle, unroll
 
 F64 = torch.float64
 pytestmark = pytest.mark.skipif(not dcsg_fused.available(), reason="numba not installed")
@@ -197,3 +197,16 @@ def test_lazy_bound_keeps_every_normal_probability(dtype):
         torch.testing.assert_close(got, p.to(dtype).double(), rtol=rtol, atol=0)
         skipped += int((p == 0).sum())
     assert skipped > problem.budget * 100  # most coordinates were skipped
+
+
+def test_auto_routing_sends_large_batches_to_the_torch_path():
+    rng = np.random.default_rng(61)
+    problem, W = _instance(rng, 6, 14, 0.35, 3, batch=(1,))
+    limit = fused_max_rows(problem.f)
+    big = W.expand(limit + 1, 6).clone().requires_grad_()
+    small = W.expand(limit, 6).clone().requires_grad_()
+    solver = make("dcsg", problem, noise=False)
+    assert "UnrolledDCSG" in type(solver(big).grad_fn).__name__
+    assert "FusedDCSG" in type(solver(small).grad_fn).__name__
+    forced = make("dcsg", problem, noise=False, fused=True)
+    assert "FusedDCSG" in type(forced(big).grad_fn).__name__
