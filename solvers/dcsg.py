@@ -241,6 +241,17 @@ def _backward_block(problem: Problem, w: torch.Tensor, grad: torch.Tensor,
     return gw
 
 
+def _replayed_backward(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
+                       noise: list[torch.Tensor] | None, grad: torch.Tensor
+                       ) -> tuple[torch.Tensor | None, ...]:
+    """A backward with ``create_graph=True``: the recorded path :func:`unroll` with the
+    same noise, differentiated by autograd, so higher derivatives stay exact."""
+    with torch.enable_grad():
+        x = unroll(problem, w, tau, hard, noise)
+        (gw,) = torch.autograd.grad(x, w, grad, create_graph=True)
+    return gw, None, None, None, None
+
+
 class _UnrolledDCSG(torch.autograd.Function):
     """D-CSG with a hand-written backward through its ``k`` steps.
 
@@ -273,10 +284,7 @@ class _UnrolledDCSG(torch.autograd.Function):
         (w,) = ctx.saved_tensors
         problem, tau, hard, noise = ctx.problem, ctx.tau, ctx.hard, ctx.noise
         if torch.is_grad_enabled():  # create_graph=True: replay the recorded path
-            with torch.enable_grad():
-                x = unroll(problem, w, tau, hard, noise)
-                (gw,) = torch.autograd.grad(x, w, grad, create_graph=True)
-            return gw, None, None, None, None
+            return _replayed_backward(problem, w, tau, hard, noise, grad)
         with torch.no_grad(), flush_denormals():
             tapes = ctx.tape
             if tapes[0][0] is None:
@@ -350,10 +358,7 @@ class _FusedDCSG(torch.autograd.Function):
         (w,) = ctx.saved_tensors
         problem, tau, hard = ctx.problem, ctx.tau, ctx.hard
         if torch.is_grad_enabled():  # create_graph=True: replay the recorded path
-            with torch.enable_grad():
-                x = unroll(problem, w, tau, hard, ctx.noise)
-                (gw,) = torch.autograd.grad(x, w, grad, create_graph=True)
-            return gw, None, None, None, None
+            return _replayed_backward(problem, w, tau, hard, ctx.noise, grad)
         layout = problem.f.coverage_layout()
         n = w.shape[-1]
         flat_w, flat_grad = w.reshape(-1, n), grad.reshape(-1, n)

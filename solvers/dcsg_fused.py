@@ -97,6 +97,15 @@ if numba is not None:
         return acc
 
     @_jit
+    def _logit(gain: float, penalty: float, rest: float, noise: Any, has_noise: bool, t: int,
+               j: int, tau: float) -> float:
+        """``(gain - 2 lam w_j (1 - s_j) + G_tj) / tau``."""
+        z = gain - penalty * rest
+        if has_noise:
+            z += noise[t, j]
+        return z / tau
+
+    @_jit
     def _forward_kernel(e_ptr: Any, e_tgt: Any, weights: Any, singleton: Any, penalty: Any,
                         noise: Any, has_noise: bool, tau: float, hard: bool, tiny: float,
                         s: Any, rests: Any, probs: Any, choice: Any) -> Any:
@@ -124,10 +133,7 @@ if numba is not None:
             top = -1
             for j in range(n):
                 rests[t, j] = 1.0 - s[j]
-                z = gains[j] - penalty[j] * rests[t, j]
-                if has_noise:
-                    z += noise[t, j]
-                z /= tau
+                z = _logit(gains[j], penalty[j], rests[t, j], noise, has_noise, t, j, tau)
                 logits[j] = z
                 if z > best:
                     best = z
@@ -137,10 +143,8 @@ if numba is not None:
             high = stop
             if top >= 0:
                 gains[top] = _gain(top, e_ptr, e_tgt, weighted_miss)
-                z = gains[top] - penalty[top] * rests[t, top]
-                if has_noise:
-                    z += noise[t, top]
-                logits[top] = z / tau
+                logits[top] = _logit(gains[top], penalty[top], rests[t, top], noise, has_noise,
+                                     t, top, tau)
                 high = max(high, logits[top])
             count = 0
             for j in range(n):
@@ -156,10 +160,8 @@ if numba is not None:
                     continue
                 if j != top:
                     gains[j] = _gain(j, e_ptr, e_tgt, weighted_miss)
-                    z = gains[j] - penalty[j] * rests[t, j]
-                    if has_noise:
-                        z += noise[t, j]
-                    logits[j] = z / tau
+                    logits[j] = _logit(gains[j], penalty[j], rests[t, j], noise, has_noise,
+                                       t, j, tau)
                     high = max(high, logits[j])
                 candidates[kept] = j
                 kept += 1
