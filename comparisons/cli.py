@@ -105,23 +105,28 @@ def _progress(quiet: bool, name: str) -> Any:
 @click.option("--name", default=None, help="run name (default: the preset's)")
 @click.option("--quiet", is_flag=True, help="no progress bar and no summary")
 @click.option("--no-report", is_flag=True, help="skip writing the report")
+@click.option("--save-predictions", is_flag=True, default=None,
+              help="each cell writes RUN_DIR/predictions/CELL_KEY.npz (w_hat, w, mu of its "
+                   "test split) and its instance under RUN_DIR/instances/")
 @_grid_options
 def compare_cmd(config: str | None, run_dir: Path | None, executor: str | None,
                 workers: int | None, ray_address: str | None, name: str | None, quiet: bool,
-                no_report: bool, **grid: str | None) -> None:
+                no_report: bool, save_predictions: bool | None, **grid: str | None) -> None:
     """Run a grid of solvers x models x sample sizes x seeds (resumable).
 
     CONFIG is a preset (quick, paper, ...) or a TOML file whose keys equal these flags.
     With no CONFIG and no flags, runs the `quick` preset into runs/quick/.
     """
-    from comparisons.report import summary_table, write_report
+    from comparisons.report import write_report
+    from comparisons.report_e3 import summary_table
     from comparisons.runner import run_sweep
     from comparisons.store import ResultStore
 
     overrides: dict[str, Any] = {k: _parse_list(k, CELL_KEYS[k][0], v)
                                  for k, v in grid.items() if v is not None}
     for key, value in (("executor", executor), ("workers", workers),
-                       ("ray_address", ray_address), ("name", name)):
+                       ("ray_address", ray_address), ("name", name),
+                       ("save_predictions", save_predictions)):
         if value is not None:
             overrides[key] = value
     if config is None and not any(k in CELL_KEYS for k in overrides):
@@ -164,6 +169,8 @@ def compare_cmd(config: str | None, run_dir: Path | None, executor: str | None,
 @click.option("--run-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="default runs/e1 or runs/e2")
 @click.option("--instances", type=int, default=200, show_default=True, help="E1 instances")
+@click.option("--sweep-instances", type=click.IntRange(min=0), default=100, show_default=True,
+              help="E1 cost sweep: instances per cost level (0 skips the sweep)")
 @click.option("--tau", type=float, default=None, help="D-CSG temperature")
 @click.option("--n-train", type=int, default=200, show_default=True, help="E2 samples")
 @click.option("--epochs", type=int, default=300, show_default=True, help="E2 DOL epochs")
@@ -171,10 +178,11 @@ def compare_cmd(config: str | None, run_dir: Path | None, executor: str | None,
 @click.option("--seeds", type=click.IntRange(min=1), default=5, show_default=True,
               help="E2: repetitions (seeds seed, seed + 1, ...); the report shows the spread")
 @click.option("--no-report", is_flag=True)
-def experiment_cmd(which: str, run_dir: Path | None, instances: int, tau: float | None,
-                   n_train: int, epochs: int, seed: int, seeds: int, no_report: bool) -> None:
+def experiment_cmd(which: str, run_dir: Path | None, instances: int, sweep_instances: int,
+                   tau: float | None, n_train: int, epochs: int, seed: int, seeds: int,
+                   no_report: bool) -> None:
     """The seed's E1 (D-CSG vs CSG vs NG) or E2 (the qualitative example)."""
-    from comparisons.experiments import e1_algorithms, e2_qualitative
+    from comparisons.experiments import e1_algorithms, e1_cost_sweep, e2_qualitative
     from comparisons.report import write_report
     from comparisons.runner import write_experiment_manifest
     from comparisons.store import ResultStore
@@ -182,9 +190,12 @@ def experiment_cmd(which: str, run_dir: Path | None, instances: int, tau: float 
     run_dir = run_dir or Path("runs") / which
     start = time.perf_counter()
     if which == "e1":
-        params = {"instances": instances, "tau": tau, "seed": seed}
+        params = {"instances": instances, "sweep_instances": sweep_instances, "tau": tau,
+                  "seed": seed}
         try:
             records = e1_algorithms(instances=instances, tau=tau, seed=seed)
+            sweep = (e1_cost_sweep(instances=sweep_instances, tau=tau, seed=seed)
+                     if sweep_instances else [])
         except (TypeError, ValueError) as err:
             raise click.UsageError(str(err)) from None
     else:
@@ -201,6 +212,8 @@ def experiment_cmd(which: str, run_dir: Path | None, instances: int, tau: float 
     write_experiment_manifest(run_dir, which.upper(), params)
     with ResultStore(run_dir / "results.sqlite") as store:
         store.write_records(which.upper(), records)
+        if which == "e1":
+            store.write_records("E1-sweep", sweep)
     for r in records if which == "e2" else []:
         click.echo(f"seed {r['seed']}  {r['model']:8s} boundary exact rule "
                    f"{r['boundary_exact']:.3f}  CSG rule {r['boundary_csg']:.3f}")

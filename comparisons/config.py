@@ -2,14 +2,18 @@
 
 A configuration is a flat table whose keys equal the ``diffsub compare`` flag names
 (with ``-`` read as ``_``). Every cell parameter accepts one value or a list; lists
-expand to the Cartesian grid. ``solver`` names ``"mse"`` (two-stage) or a registered
-differentiable solver (DOL through it); ``[solver_options.NAME]`` tables pass typed
-options to that solver. Unknown keys, wrong types and unknown solvers are
-:class:`ConfigError` naming the key, raised before anything runs.
+expand to the Cartesian grid. ``solver`` names ``"mse"`` (two-stage), a registered
+differentiable solver (DOL through it) or a reference (``oracle``, ``constant``,
+``mse-scaled``); ``[solver_options.NAME]`` tables pass typed options to that solver, and
+``[solver_grid.NAME]`` tables narrow grid axes for that solver's cells only (e.g. fewer
+seeds for a slow solver: ``[solver_grid.lp] seed = [0, 1, 2, 3, 4]``). Unknown keys,
+wrong types and unknown solvers are :class:`ConfigError` naming the key, raised before
+anything runs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import itertools
 import json
@@ -19,9 +23,12 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from comparisons.experiments import REFERENCES
+from comparisons.metrics import DECIDE_RULES
 from comparisons.models import MODELS
 from comparisons.scenarios import KINDS
 from solvers import available, get
+from solvers.discrete import MAX_EXACT_N
 from solvers.options import parse_options
 
 __all__ = ["CELL_KEYS", "RUN_KEYS", "Cell", "ConfigError", "SweepConfig", "load_config",
@@ -54,6 +61,7 @@ CELL_KEYS: dict[str, tuple[type, Any]] = {
     "seed": (int, 0),
     "instance_seed": (int, 0),
     "scale_output": (bool, True),
+    "decide": (str, "csg"),
     "threads": (int, 1),
 }
 # Keys that shape how a run executes, not what it computes (excluded from the identity).
@@ -62,10 +70,11 @@ RUN_KEYS: dict[str, tuple[type, Any]] = {
     "executor": (str, "local"),
     "workers": (int, 2),
     "ray_address": (str, ""),
+    "save_predictions": (bool, False),
 }
 EXECUTORS = ("local", "process", "ray")
 # Grid axes in the order cells are enumerated (slowest first).
-_AXIS_ORDER = ["experiment", "kind", "model", "n_train", "solver", "seed"]
+_AXIS_ORDER = ["experiment", "kind", "model", "n_train", "solver", "instance_seed", "seed"]
 
 
 def _check_type(key: str, value: Any, tp: type) -> Any:
@@ -94,7 +103,8 @@ class Cell:
     def label(self) -> str:
         """Short human-readable name for progress bars and error lists."""
         p = self.params
-        return f"{p['model']}/{p['solver']}/n_train={p['n_train']}/seed={p['seed']}"
+        return (f"{p['model']}/{p['solver']}/n_train={p['n_train']}/seed={p['seed']}"
+                f"/instance={p['instance_seed']}")
 
 
 @dataclass(frozen=True)
@@ -104,21 +114,28 @@ class SweepConfig:
     grid: dict[str, list[Any]]
     solver_options: dict[str, dict[str, Any]]
     run: dict[str, Any]
+    solver_grid: dict[str, dict[str, list[Any]]] = dataclasses.field(default_factory=dict)
 
     def cells(self) -> list[Cell]:
-        """The Cartesian grid, in a deterministic order."""
+        """The Cartesian grid, narrowed by ``solver_grid``, in a deterministic order."""
         keys = [k for k in _AXIS_ORDER if k in self.grid] + sorted(
             k for k in self.grid if k not in _AXIS_ORDER)
         out = []
         for combo in itertools.product(*(self.grid[k] for k in keys)):
             params = dict(zip(keys, combo, strict=True))
+            narrow = self.solver_grid.get(params["solver"], {})
+            if any(params[key] not in values for key, values in narrow.items()):
+                continue
             opts = self.solver_options.get(params["solver"], {})
             out.append(Cell(params=params, solver_options=dict(sorted(opts.items()))))
         return out
 
     def identity(self) -> dict[str, Any]:
         """What determines the results (the run settings excluded): the resume check."""
-        return {"grid": self.grid, "solver_options": self.solver_options}
+        identity: dict[str, Any] = {"grid": self.grid, "solver_options": self.solver_options}
+        if self.solver_grid:
+            identity["solver_grid"] = self.solver_grid
+        return identity
 
 
 def preset_names() -> list[str]:
@@ -169,10 +186,11 @@ def load_config(source: str | Path | None = None, overrides: dict[str, Any] | No
         if value is not None:
             raw[key] = value
     solver_options = _validate_solver_options(raw.pop("solver_options", {}))
+    solver_grid_raw = raw.pop("solver_grid", {})
     unknown = sorted(set(raw) - set(CELL_KEYS) - set(RUN_KEYS))
     if unknown:
         raise ConfigError(f"config: unknown key(s) {', '.join(unknown)}; valid keys: "
-                          f"{', '.join([*CELL_KEYS, *RUN_KEYS, 'solver_options'])}")
+                          f"{', '.join([*CELL_KEYS, *RUN_KEYS, 'solver_options', 'solver_grid'])}")
     run = {}
     for key, (tp, default) in RUN_KEYS.items():
         run[key] = _check_type(key, raw.get(key, default), tp)
@@ -189,15 +207,52 @@ def load_config(source: str | Path | None = None, overrides: dict[str, Any] | No
             raise ConfigError(f"{key}: an empty list leaves nothing to run")
         grid[key] = [_check_type(key, v, tp) for v in values]
     _check_values(grid)
-    return SweepConfig(grid=grid, solver_options=solver_options, run=run)
+    solver_grid = _validate_solver_grid(solver_grid_raw, grid)
+    return SweepConfig(grid=grid, solver_options=solver_options, run=run,
+                       solver_grid=solver_grid)
+
+
+def _validate_solver_grid(table: Any, grid: dict[str, list[Any]]
+                          ) -> dict[str, dict[str, list[Any]]]:
+    """``[solver_grid.NAME]``: per-solver subsets of grid axes (each value in the grid)."""
+    if not isinstance(table, dict):
+        raise ConfigError("solver_grid: expected a table of [solver_grid.NAME] tables")
+    out: dict[str, dict[str, list[Any]]] = {}
+    for name, axes in table.items():
+        where = f"solver_grid.{name}"
+        if name not in grid["solver"]:
+            raise ConfigError(f"{where}: {name!r} is not on the solver axis "
+                              f"({', '.join(grid['solver'])})")
+        if not isinstance(axes, dict):
+            raise ConfigError(f"{where}: expected a table of axis = [values]")
+        out[name] = {}
+        for key, value in axes.items():
+            if key not in CELL_KEYS or key == "solver":
+                raise ConfigError(f"{where}.{key}: not a grid axis it can narrow")
+            values = value if isinstance(value, list) else [value]
+            checked = [_check_type(f"{where}.{key}", v, CELL_KEYS[key][0]) for v in values]
+            outside = [v for v in checked if v not in grid[key]]
+            if not checked or outside:
+                raise ConfigError(f"{where}.{key}: expected values of the grid's {key} "
+                                  f"axis {grid[key]}, got {values}")
+            out[name][key] = checked
+    return out
 
 
 def _check_values(grid: dict[str, list[Any]]) -> None:
     differentiable = sorted(name for name in available() if get(name).differentiable)
     for s in grid["solver"]:
-        if s != "mse" and s not in differentiable:
-            raise ConfigError(f"solver: {s!r} is not 'mse' or a differentiable solver; "
-                              f"choose from mse, {', '.join(differentiable)}")
+        if s != "mse" and s not in REFERENCES and s not in differentiable:
+            raise ConfigError(f"solver: {s!r} is not 'mse', a reference or a differentiable "
+                              f"solver; choose from mse, {', '.join(REFERENCES)}, "
+                              f"{', '.join(differentiable)}")
+    for rule in grid["decide"]:
+        if rule not in DECIDE_RULES:
+            raise ConfigError(f"decide: expected one of {', '.join(DECIDE_RULES)}, "
+                              f"got {rule!r}")
+        if rule == "exact" and max(grid["n"]) > MAX_EXACT_N:
+            raise ConfigError(f"decide: 'exact' enumerates subsets and needs n <= "
+                              f"{MAX_EXACT_N}, got n = {max(grid['n'])}; use csg or greedy")
     for m in grid["model"]:
         if m not in MODELS:
             raise ConfigError(f"model: expected one of {', '.join(MODELS)}, got {m!r}")

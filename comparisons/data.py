@@ -10,7 +10,8 @@ optimize", 2022; PyEPO's shortest-path data):
 and the cost handed to the decision is ``w_j = alpha * v_j * c_j / E[c_j]`` with ``v_j``
 route ``j``'s own value ``f({j})``. ``alpha`` is calibrated by bisection so that CSG on
 true costs picks ``(1 + k) / 2`` routes on average: costs are then comparable to values,
-and the context decides which routes are worth their cost.
+and the context decides which routes are worth their cost. Calibration uses the
+noiseless costs, so one ``seed`` gives the same expected costs at every noise level.
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ import torch
 from relax.validation import check_positive_int, check_real
 from solvers import Problem, make
 
-__all__ = ["CostMap", "Dataset", "Split", "make_cost_map", "make_dataset", "selection_sizes"]
+__all__ = ["CostMap", "Dataset", "Split", "draw_split", "make_cost_map", "make_dataset",
+           "selection_sizes"]
 
 
 @dataclass(frozen=True)
@@ -72,14 +74,14 @@ def make_cost_map(problem: Problem, d: int = 6, degree: int = 4, noise: float = 
     n = problem.n
     B = (rng.random((n, d)) < 0.5).astype(np.float64)
     z = rng.standard_normal((calibration_samples, d))
-    eps = rng.uniform(1 - noise, 1 + noise, size=(calibration_samples, n))
     base = CostMap(B, degree, noise, np.ones(n), 1.0)._base(z)
     value = problem.f.gains(torch.zeros(n, dtype=torch.float64)).numpy()
     unit = value / base.mean(0)
     target = (1 + min(problem.k, n)) / 2
 
     def mean_picks(alpha: float) -> float:
-        w = torch.from_numpy(alpha * base * unit * eps)
+        # The noiseless costs: the calibrated map is the same at every noise level.
+        w = torch.from_numpy(alpha * base * unit)
         return float(selection_sizes(problem, w).mean())
 
     lo, hi = 1e-4, 1.0
@@ -94,13 +96,20 @@ def make_cost_map(problem: Problem, d: int = 6, degree: int = 4, noise: float = 
 
 @dataclass(frozen=True)
 class Split:
-    """Contexts ``z`` (N, d) and true costs ``w`` (N, n)."""
+    """Contexts ``z`` (N, d), observed costs ``w`` (N, n) and, where known, expected costs
+    ``mu = E[w | z]`` (N, n): the noiseless cost map (``None`` for observed data only)."""
 
     z: torch.Tensor
     w: torch.Tensor
+    mu: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return self.z.shape[0]
+
+    @property
+    def expected(self) -> torch.Tensor:
+        """``mu`` where known, else the observed ``w`` (unbiased: ``g`` is linear in ``w``)."""
+        return self.w if self.mu is None else self.mu
 
 
 @dataclass(frozen=True)
@@ -110,20 +119,38 @@ class Dataset:
     train: Split
     val: Split
     test: Split
-    cost_map: CostMap
+    cost_map: CostMap | None
+
+
+# Stream ids: each split draws its contexts and its noise from its own generator, so no
+# split depends on another's size.
+_STREAMS = {"train": 0, "val": 1, "test": 2}
+
+
+def draw_split(cost_map: CostMap, size: int, seed: int, split: str,
+               dtype: torch.dtype = torch.float32) -> Split:
+    """The first ``size`` samples of split ``split``'s streams for data seed ``seed``.
+
+    Contexts and noise come from two generators seeded by ``(seed, split, part)`` and are
+    drawn row by row, so a split of 50 samples is the first 50 rows of one of 100: training
+    sets are nested, and validation and test sets do not depend on ``n_train``.
+    """
+    check_positive_int(size, "size")
+    stream = _STREAMS[split]
+    z = np.random.default_rng([seed, stream, 0]).standard_normal((size, cost_map.d))
+    w = cost_map.sample(z, np.random.default_rng([seed, stream, 1]))
+    return Split(torch.as_tensor(z, dtype=dtype), torch.as_tensor(w, dtype=dtype),
+                 torch.as_tensor(cost_map.mean(z), dtype=dtype))
 
 
 def make_dataset(cost_map: CostMap, n_train: int, n_val: int = 200, n_test: int = 1000,
                  seed: int = 0, dtype: torch.dtype = torch.float32) -> Dataset:
-    """Sample the three splits (reproducible by ``seed``; splits independent)."""
+    """Sample the three splits (reproducible by ``seed``; see :func:`draw_split`)."""
     sizes = {"n_train": n_train, "n_val": n_val, "n_test": n_test}
     for name, size in sizes.items():
         check_positive_int(size, name)
-    rng = np.random.default_rng(seed)
-
-    def split(size: int) -> Split:
-        z = rng.standard_normal((size, cost_map.d))
-        w = cost_map.sample(z, rng)
-        return Split(torch.as_tensor(z, dtype=dtype), torch.as_tensor(w, dtype=dtype))
-
-    return Dataset(split(n_train), split(n_val), split(n_test), cost_map)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed: expected a non-negative int, got {seed!r}")
+    return Dataset(draw_split(cost_map, n_train, seed, "train", dtype),
+                   draw_split(cost_map, n_val, seed, "val", dtype),
+                   draw_split(cost_map, n_test, seed, "test", dtype), cost_map)

@@ -1,12 +1,14 @@
 """The seed's three experiments, as functions that return tidy records (lists of dicts).
 
 * E1 (algorithms): on random coverage instances, the ratios relaxed(D-CSG)/value(CSG)
-  and value(NG)/value(CSG), and the D-CSG/CSG runtime ratio.
+  and value(NG)/value(CSG), each algorithm's ratio to the exact optimum, the D-CSG/CSG
+  runtime ratio, and a sweep of the cost level (:func:`e1_cost_sweep`).
 * E2 (qualitative): the seed's Table I function, k = 2, w3 = 1; linear cost models fit
   by MSE and by DOL; their decision boundaries against the optimal ones.
-* E3 (quantitative): normalized test regret of a trained predictor, one grid cell at a
-  time (:func:`e3_cell`), for the sweep runner to repeat over solvers x models x
-  sample sizes x seeds.
+* E3 (quantitative): test regret of a trained predictor against the best decision on
+  expected costs (:mod:`comparisons.metrics`), one grid cell at a time (:func:`e3_cell`),
+  for the sweep runner to repeat over solvers x models x sample sizes x seeds, with the
+  references ``oracle``, ``constant`` and ``mse-scaled``.
 
 Reference: the seed, Section "Experiments".
 """
@@ -22,14 +24,15 @@ import numpy as np
 import torch
 
 from comparisons.data import CostMap, make_cost_map, make_dataset
-from comparisons.metrics import regret
+from comparisons.metrics import check_decide, evaluate
 from comparisons.models import make_model
 from comparisons.scenarios import make_scenario
-from comparisons.training import predict, train
+from comparisons.training import History, predict, train, validation_value
 from relax import TabularFunction
 from solvers import Problem, make
 
-__all__ = ["E2_BOUNDARY", "e1_algorithms", "e2_ground_truth", "e2_qualitative", "e3_cell",
+__all__ = ["E1_COST_LEVELS", "E2_BOUNDARY", "REFERENCES", "SCALES", "best_scale", "e1_algorithms",
+           "e1_cost_sweep", "e2_ground_truth", "e2_qualitative", "e3_cell", "loss_of",
            "setting"]
 
 Record = dict[str, Any]
@@ -45,14 +48,31 @@ def _median_seconds(fn: Any, repeats: int) -> float:
     return float(np.median(times))
 
 
+def _decision_values(problem: Problem, w: torch.Tensor, dcsg: Any) -> dict[str, float]:
+    """g of each discrete rule's decision (and D-CSG's relaxed objective) on costs ``w``."""
+    values = {name: float(problem.value(make(name, problem)(w), w))
+              for name in ("exact", "csg", "greedy", "distorted-greedy")}
+    values["dcsg"] = float(problem.relaxed(dcsg(w), w))
+    return values
+
+
+def _ratios(values: dict[str, float], prefix: str, base: str) -> Record:
+    ok = values[base] > 0
+    return {f"{prefix}_{name.replace('-', '_')}": values[name] / values[base] if ok else math.nan
+            for name in ("dcsg", "csg", "greedy", "distorted-greedy") if name != base}
+
+
 def e1_algorithms(instances: int = 200, n: int = 15, k: int = 5, lam: float = 1.0,
                   tau: float | None = None, kind: str = "coverage", seed: int = 0,
                   timing_repeats: int = 5) -> list[Record]:
     """E1: one record per random instance (a fresh scenario and one cost draw).
 
-    Records: ``ratio_dcsg`` = relaxed(D-CSG in eval mode)/value(CSG), ``ratio_ng`` =
-    value(NG)/value(CSG), and median single-instance times of CSG, D-CSG forward and
-    D-CSG forward + backward (ms). Instances where CSG's value is <= 0 get NaN ratios.
+    Costs ``w_j = U(0.2, 0.8) v_j + 0.05`` with ``v_j = f({j})``. Records: ``ratio_dcsg``
+    = relaxed(D-CSG in eval mode)/value(CSG), ``ratio_ng`` = value(NG)/value(CSG), each
+    algorithm's ratio to the exact optimum (``opt_csg``, ``opt_greedy``,
+    ``opt_distorted_greedy``, ``opt_dcsg``), and median single-instance times of CSG,
+    D-CSG forward and D-CSG forward + backward (ms). Instances where CSG's value (or the
+    optimum) is <= 0 get NaN ratios.
     """
     records = []
     opts = {} if tau is None else {"tau": tau}
@@ -62,11 +82,9 @@ def e1_algorithms(instances: int = 200, n: int = 15, k: int = 5, lam: float = 1.
         rng = np.random.default_rng(seed * 100_003 + i)
         value = scenario.f.gains(torch.zeros(n, dtype=torch.float64))
         w = torch.from_numpy(rng.uniform(0.2, 0.8, n)) * value + 0.05
-        csg, ng = make("csg", problem), make("greedy", problem)
+        csg = make("csg", problem)
         dcsg = make("dcsg", problem, **opts).eval()
-        best = float(problem.value(csg(w), w))
-        relaxed = float(problem.relaxed(dcsg(w), w))
-        greedy = float(problem.value(ng(w), w))
+        values = _decision_values(problem, w, dcsg)
         wr = w.clone().requires_grad_()
 
         def forward_backward(wr: torch.Tensor = wr, dcsg: Any = dcsg,
@@ -76,15 +94,49 @@ def e1_algorithms(instances: int = 200, n: int = 15, k: int = 5, lam: float = 1.
         t_csg = _median_seconds(lambda csg=csg, w=w: csg(w), timing_repeats)
         t_fwd = _median_seconds(lambda dcsg=dcsg, w=w: dcsg(w), timing_repeats)
         t_fb = _median_seconds(forward_backward, timing_repeats)
-        ok = best > 0
+        ok = values["csg"] > 0
         records.append({
             "experiment": "E1", "instance": i, "kind": kind, "n": n, "k": k, "lam": lam,
-            "tau": dcsg.options.tau, "csg_value": best,
-            "ratio_dcsg": relaxed / best if ok else math.nan,
-            "ratio_ng": greedy / best if ok else math.nan,
+            "tau": dcsg.options.tau, "csg_value": values["csg"],
+            "exact_value": values["exact"],
+            "ratio_dcsg": values["dcsg"] / values["csg"] if ok else math.nan,
+            "ratio_ng": values["greedy"] / values["csg"] if ok else math.nan,
+            **_ratios(values, "opt", "exact"),
             "csg_ms": 1e3 * t_csg, "dcsg_forward_ms": 1e3 * t_fwd,
             "dcsg_forward_backward_ms": 1e3 * t_fb,
         })
+    return records
+
+
+E1_COST_LEVELS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0)
+
+
+def e1_cost_sweep(levels: tuple[float, ...] = E1_COST_LEVELS, instances: int = 100,
+                  n: int = 15, k: int = 5, lam: float = 1.0, tau: float | None = None,
+                  kind: str = "coverage", seed: int = 0) -> list[Record]:
+    """E1's cost sweep: where naive greedy beats CSG and where it does not.
+
+    For each cost level ``c`` and instance, costs ``w_j = c v_j u_j`` with ``v_j = f({j})``
+    the element's own value and ``u_j ~ U(0.75, 1.25)``; the same scenarios and ``u`` at
+    every level. Records each algorithm's value divided by the exact optimum
+    (``opt_*``, NaN where the optimum is <= 0) and by CSG's (``csg_*``).
+    """
+    opts = {} if tau is None else {"tau": tau}
+    records = []
+    for i in range(instances):
+        scenario = make_scenario(kind, n=n, seed=seed * 100_003 + i)
+        problem = Problem(scenario.f, k=k, lam=lam)
+        value = scenario.f.gains(torch.zeros(n, dtype=torch.float64))
+        jitter = torch.from_numpy(np.random.default_rng([seed, i]).uniform(0.75, 1.25, n))
+        dcsg = make("dcsg", problem, **opts).eval()
+        for level in levels:
+            w = level * value * jitter
+            values = _decision_values(problem, w, dcsg)
+            records.append({"experiment": "E1-sweep", "instance": i, "level": level,
+                            "kind": kind, "n": n, "k": k, "lam": lam,
+                            "tau": dcsg.options.tau, **{f"value_{name.replace('-', '_')}": v
+                                                        for name, v in values.items()},
+                            **_ratios(values, "opt", "exact"), **_ratios(values, "csg", "csg")})
     return records
 
 
@@ -189,33 +241,80 @@ def setting(kind: str, n: int, k: int, lam: float, d: int, degree: int, noise: f
     return problem, make_cost_map(problem, d=d, degree=degree, noise=noise, seed=instance_seed)
 
 
-def e3_cell(*, n_train: int, model: str = "nn1", loss: str = "mse", solver: str | None = None,
+REFERENCES: tuple[str, ...] = ("oracle", "constant", "mse-scaled")
+# mse-scaled's candidate scalars: 2^-3 .. 2^1 in 32 geometric steps (1 is among them).
+SCALES = tuple(float(2.0 ** (-3 + 4 * i / 32)) for i in range(33))
+
+
+def loss_of(solver: str) -> str:
+    """The training loss behind a value of the ``solver`` axis."""
+    if solver in ("mse", "mse-scaled"):
+        return "mse"
+    return "none" if solver in ("oracle", "constant") else "dol"
+
+
+def best_scale(problem: Problem, w_val: torch.Tensor, w_hat_val: torch.Tensor,
+               decide_rule: str = "csg") -> float:
+    """The scalar ``c`` of :data:`SCALES` maximizing ``mean g(S(c w_hat), w)`` on validation
+    (ties to the ``c`` closest to 1: no scaling unless it decides better)."""
+    values = {c: validation_value(problem, w_val, c * w_hat_val, decide_rule) for c in SCALES}
+    return max(sorted(SCALES, key=lambda c: abs(math.log(c))), key=lambda c: values[c])
+
+
+def e3_cell(*, n_train: int, model: str = "nn1", solver: str = "mse",
             solver_options: dict[str, Any] | None = None, seed: int = 0, kind: str = "coverage",
             n: int = 15, k: int = 5, lam: float = 1.0, d: int = 6, degree: int = 4,
             noise: float = 0.5, n_val: int = 200, n_test: int = 1000, epochs: int = 30,
             batch_size: int = 32, lr: float = 1e-2, mse_weight: float = 0.0,
-            instance_seed: int = 0, scale_output: bool = True) -> Record:
-    """E3: train one predictor and score its test decisions; one flat record.
+            instance_seed: int = 0, scale_output: bool = True, decide: str = "csg",
+            return_predictions: bool = False) -> Record:
+    """E3: train one predictor (or build a reference) and score its test decisions.
 
-    The scenario and cost map depend on ``instance_seed`` only; ``seed`` draws the data
-    and initializes the model, so seeds differ in data, not in the task. With
+    ``solver`` is a value of the comparison's solver axis: ``"mse"`` (two-stage), a
+    differentiable solver (DOL through it), or a reference: ``"oracle"`` (``w_hat = mu(z)``),
+    ``"constant"`` (the training costs' mean) or ``"mse-scaled"`` (the ``mse`` model times
+    the scalar of :func:`best_scale`). The scenario and cost map depend on
+    ``instance_seed`` only; ``seed`` draws the data and initializes the model. With
     ``scale_output`` the predictor's softplus output is multiplied by the training costs'
     per-route mean (computed from the training split only), for MSE and DOL alike.
+    Decisions use the rule ``decide``; the record's metrics are those of
+    :func:`comparisons.metrics.evaluate` on the test split's expected costs. With
+    ``return_predictions`` the record also holds ``predictions``: float64 arrays ``w_hat``,
+    ``w`` and ``mu`` of the test split.
     """
+    check_decide(decide, n)
+    loss = loss_of(solver)
     problem, cost_map = setting(kind, n, k, float(lam), d, degree, float(noise), instance_seed)
     data = make_dataset(cost_map, n_train, n_val=n_val, n_test=n_test, seed=seed)
-    net = make_model(model, d, n, seed=seed,
-                     output_scale=data.train.w.mean(0) if scale_output else None)
-    # train() seeds the solver's noise from the cell's seed: reproducible rows.
-    history = train(net, data, problem, loss=loss, solver=solver if loss == "dol" else None,
-                    solver_options=solver_options if loss == "dol" else None, epochs=epochs,
-                    batch_size=batch_size, lr=lr, seed=seed, mse_weight=mse_weight)
-    report = regret(problem, data.test.w, predict(net, data.test.z))
-    return {
-        "experiment": "E3", "kind": kind, "model": model, "loss": loss,
-        "solver": solver if loss == "dol" else "mse", "n_train": n_train, "seed": seed,
-        **report.as_dict(),
+    history = History()
+    scale = 1.0
+    if solver == "oracle":
+        w_hat = data.test.expected
+    elif solver == "constant":
+        w_hat = data.train.w.mean(0).expand_as(data.test.w)
+    else:
+        net = make_model(model, d, n, seed=seed,
+                         output_scale=data.train.w.mean(0) if scale_output else None)
+        # train() seeds the solver's noise from the cell's seed: reproducible rows.
+        history = train(net, data, problem, loss=loss,
+                        solver=solver if loss == "dol" else None,
+                        solver_options=solver_options if loss == "dol" else None,
+                        epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+                        mse_weight=mse_weight, decide_rule=decide)
+        if solver == "mse-scaled":
+            scale = best_scale(problem, data.val.w, predict(net, data.val.z), decide)
+        w_hat = scale * predict(net, data.test.z)
+    report = evaluate(problem, w_hat, data.test.expected, data.test.w, decide_rule=decide)
+    record: Record = {
+        "experiment": "E3", "kind": kind, "model": model, "loss": loss, "solver": solver,
+        "n_train": n_train, "seed": seed, "instance_seed": instance_seed, "noise": noise,
+        **report.as_dict(), "scale": scale,
         "train_seconds": history.train_seconds, "forward_ms": history.forward_ms,
         "backward_ms": history.backward_ms, "best_epoch": history.best_epoch,
-        "best_val_regret": history.best_val_regret,
+        "best_val_value": history.best_val_value if history.val_value else None,
     }
+    if return_predictions:
+        record["predictions"] = {
+            "w_hat": w_hat.double().numpy(), "w": data.test.w.double().numpy(),
+            "mu": data.test.expected.double().numpy()}
+    return record

@@ -1,4 +1,5 @@
-"""Reading one problem instance from JSON or ``.npz`` (never pickle), for ``diffsub solve``.
+"""One problem instance as JSON or ``.npz`` (never pickle): read for ``diffsub solve``,
+written for saved predictions (:func:`save_instance`).
 
 Keys (JSON object or ``.npz`` arrays):
 
@@ -28,7 +29,7 @@ from relax import (
 )
 from solvers import Problem
 
-__all__ = ["InstanceError", "load_instance"]
+__all__ = ["InstanceError", "instance_dict", "load_instance", "save_instance"]
 
 _FUNCTIONS = {"coverage": ("incidence", True), "probabilistic": ("probs", True),
               "facility": ("similarity", False), "tabular": ("values", False)}
@@ -121,3 +122,39 @@ def load_instance(path: str | Path) -> tuple[Problem, torch.Tensor]:
     except (TypeError, ValueError) as err:
         raise InstanceError(str(err)) from None
     return problem, w
+
+
+def instance_dict(problem: Problem, w: torch.Tensor | np.ndarray) -> dict[str, Any]:
+    """The instance-file keys of ``(problem, w)`` as JSON-ready values (the inverse of
+    :func:`load_instance`, for weighted and probabilistic coverage and facility location)."""
+    f = problem.f
+    out: dict[str, Any]
+    if isinstance(f, WeightedCoverage):
+        csr = f.matrix()
+        # Index lists imply m = largest index + 1: targets past it are covered by no
+        # element and add nothing to f, so their weights are left out.
+        m = int(csr.indices.max()) + 1 if csr.nnz else 0
+        out = {"function": "coverage",
+               "incidence": [csr.indices[csr.indptr[i]:csr.indptr[i + 1]].tolist()
+                             for i in range(f.n)],
+               "weights": f.weights[:m].tolist()}
+    elif isinstance(f, ProbabilisticCoverage):
+        out = {"function": "probabilistic", "probs": f.matrix().toarray().tolist(),
+               "weights": f.weights.tolist()}
+    elif isinstance(f, FacilityLocation):
+        out = {"function": "facility", "similarity": f.matrix().toarray().tolist()}
+    else:
+        raise TypeError(f"problem: no instance format for {type(f).__name__}")
+    out.update(k=int(problem.k), lam=float(problem.lam),
+               w=np.asarray(torch.as_tensor(w, dtype=torch.float64)).tolist())
+    return out
+
+
+def save_instance(path: str | Path, problem: Problem, w: torch.Tensor | np.ndarray) -> Path:
+    """Write ``(problem, w)`` as a JSON instance file (``diffsub solve`` reads it)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(instance_dict(problem, w)))
+    tmp.replace(path)
+    return path

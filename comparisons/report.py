@@ -3,8 +3,11 @@
 ``write_report(run_dir, out_dir)`` reads ``results.sqlite`` and ``manifest.json`` and
 writes, for whatever the run holds:
 
-* ``e3_regret.md``: normalized test regret vs training-set size per model, mean +- std
-  over seeds for every solver, with a figure per model (``figures/e3_regret.png``);
+* ``e3_regret.md``: test regret vs training-set size per model, mean and 95% CI over
+  replicates for every solver and reference, the paired difference to MSE, and the
+  seed's metric beside it, with a figure (``figures/e3_regret.png``);
+* ``noise_study.md`` instead, for a run over several noise levels (and
+  ``noise_study.csv`` for its rows);
 * ``runtime.md``: training time and solver forward/backward time per solver;
 * ``e1_algorithms.md``: the D-CSG/CSG and NG/CSG ratio distributions and runtime ratio;
 * ``e2_qualitative.md``: the decision boundaries and the seed's Fig. 4-like figure;
@@ -28,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from comparisons.report_e3 import e3_page, noise_page, solver_order, summary_table
 from comparisons.store import ResultStore
 
 __all__ = ["summary_table", "write_report"]
@@ -52,35 +56,12 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
-def _solver_order(solvers: set[str]) -> list[str]:
-    return sorted(solvers, key=lambda s: (s != "mse", s))
-
-
-def summary_table(rows: list[dict[str, Any]]) -> str:
-    """Regret mean ± std over seeds per (model, n_train) x solver, and time per solver."""
-    ok = [r for r in rows if r["status"] == "ok"]
-    if not ok:
-        return "no finished cells"
-    solvers = _solver_order({r["solver"] for r in ok})
-    groups: dict[tuple[str, int], dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
-    for r in ok:
-        groups[(r["model"], r["n_train"])][r["solver"]].append(r["regret_mean"])
-    body = []
-    for (model, n_train) in sorted(groups):
-        body.append([model, str(n_train)] + [_fmt(*_mean_std(groups[(model, n_train)][s]))
-                                             for s in solvers])
-    regret = _table(["model", "n_train", *solvers], body)
-    timing = _runtime_rows(ok)
-    return regret + "\n\n" + _table(
-        ["solver", "train s (mean)", "forward ms/batch", "backward ms/batch", "cells"], timing)
-
-
 def _runtime_rows(ok: list[dict[str, Any]]) -> list[list[str]]:
     by: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for r in ok:
         by[r["solver"]].append(r)
     out = []
-    for s in _solver_order(set(by)):
+    for s in solver_order(set(by)):
         rs = by[s]
         out.append([s, f"{np.mean([r['train_seconds'] for r in rs]):.2f}",
                     f"{np.mean([r['forward_ms'] for r in rs]):.2f}",
@@ -132,52 +113,6 @@ def _save(plt: Any, fig: Any, out: Path, name: str) -> None:
     plt.close(fig)
 
 
-def _e3(ok: list[dict[str, Any]], out: Path, footer: str) -> Path:
-    plt = _plt()
-    models = sorted({r["model"] for r in ok})
-    solvers = _solver_order({r["solver"] for r in ok})
-    fig, axes = plt.subplots(1, len(models), figsize=(5.5 * len(models), 4), squeeze=False)
-    sections = []
-    for ax, model in zip(axes[0], models, strict=True):
-        rows_m = [r for r in ok if r["model"] == model]
-        sizes = sorted({r["n_train"] for r in rows_m})
-        body = []
-        for n_train in sizes:
-            cells = [_mean_std([r["regret_mean"] for r in rows_m
-                                if r["n_train"] == n_train and r["solver"] == s])
-                     for s in solvers]
-            body.append([str(n_train)] + [_fmt(m, sd) for m, sd in cells])
-        for s in solvers:
-            stats = [_mean_std([r["regret_mean"] for r in rows_m
-                                if r["n_train"] == n and r["solver"] == s]) for n in sizes]
-            mean = np.array([m for m, _ in stats])
-            std = np.array([sd for _, sd in stats])
-            label = "two-stage (MSE)" if s == "mse" else f"DOL: {s}"
-            ax.plot(sizes, mean, marker="o", label=label)
-            ax.fill_between(sizes, mean - std, mean + std, alpha=0.15)
-        ax.set_xscale("log")
-        ax.set_xlabel("training samples")
-        ax.set_ylabel("normalized test regret")
-        ax.set_title(model)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        excluded = sorted({r["n_excluded"] for r in rows_m})
-        seeds = sorted({r["seed"] for r in rows_m})
-        sections.append(f"## {model}\n\n" + _table(["n_train", *solvers], body) +
-                        f"\n\nMean ± std over {len(seeds)} seed(s) of each cell's mean test "
-                        f"regret. Test samples whose CSG value on true costs is <= 0 are "
-                        f"excluded from the normalized regret (per cell: "
-                        f"{', '.join(map(str, excluded))} of {rows_m[0]['n_samples']}).\n")
-    _save(plt, fig, out, "e3_regret.png")
-    page = out / "e3_regret.md"
-    page.write_text("# E3: decision regret vs training-set size\n\n"
-                    "Normalized regret |g(S_csg(w), w) - g(S_csg(w_hat), w)| / g(S_csg(w), w) "
-                    "of CSG decisions on predicted costs, scored with true costs.\n\n"
-                    "![regret vs samples](figures/e3_regret.png)\n\n" + "\n".join(sections)
-                    + footer)
-    return page
-
-
 def _runtime(ok: list[dict[str, Any]], out: Path, footer: str) -> Path:
     plt = _plt()
     rows = _runtime_rows(ok)
@@ -201,7 +136,61 @@ def _runtime(ok: list[dict[str, Any]], out: Path, footer: str) -> Path:
     return page
 
 
-def _e1(records: list[dict[str, Any]], out: Path, footer: str) -> Path:
+_E1_ALGORITHMS = (("csg", "CSG"), ("greedy", "NG"), ("distorted_greedy", "distorted greedy"),
+                  ("dcsg", "D-CSG (relaxed)"))
+
+
+def _levels_text(levels: list[float]) -> str:
+    return ", ".join(f"{v:g}" for v in levels) if levels else "none"
+
+
+def _e1_sweep(sweep: list[dict[str, Any]], out: Path) -> str:
+    """The cost-level sweep's section (table, figure, and where NG beats CSG)."""
+    plt = _plt()
+    levels = sorted({r["level"] for r in sweep})
+    body, means = [], {key: [] for key, _ in _E1_ALGORITHMS}
+    ng_better, ng_worse = [], []
+    for level in levels:
+        at = [r for r in sweep if r["level"] == level]
+        cells = []
+        for key, _ in _E1_ALGORITHMS:
+            ratio = np.array([r[f"opt_{key}"] for r in at], dtype=float)
+            means[key].append(float(np.nanmean(ratio)))
+            cells.append(f"{np.nanmean(ratio):.4f}")
+        ng = np.array([r["value_greedy"] for r in at])
+        csg = np.array([r["value_csg"] for r in at])
+        better, worse = float((ng > csg + 1e-9).mean()), float((ng < csg - 1e-9).mean())
+        (ng_better if ng.mean() > csg.mean() else ng_worse).append(level)
+        body.append([f"{level:g}", *cells, f"{better:.2f}", f"{worse:.2f}"])
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for key, label in _E1_ALGORITHMS:
+        ax.plot(levels, means[key], marker="o", label=label)
+    ax.set_xlabel("cost level c (w_j = c f({j}) u_j)")
+    ax.set_ylabel("mean value / exact optimum")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    _save(plt, fig, out, "e1_cost_sweep.png")
+    r0 = sweep[0]
+    return (
+        "\n\n## Cost sweep: where naive greedy beats CSG\n\n"
+        f"{len({r['instance'] for r in sweep})} coverage instances (n = {r0['n']}, "
+        f"k = {r0['k']}, lam = {r0['lam']}) with costs `w_j = c f({{j}}) u_j`, "
+        "`u_j ~ U(0.75, 1.25)`, the same instances and `u` at every level `c`. Each "
+        "column is the mean ratio of an algorithm's value to the exact optimum; the last "
+        "two are the fractions of instances where NG's value is above and below CSG's.\n\n"
+        "![cost sweep](figures/e1_cost_sweep.png)\n\n" +
+        _table(["cost level c", *[f"{label} / OPT" for _, label in _E1_ALGORITHMS],
+                "NG > CSG", "NG < CSG"], body) +
+        f"\n\nNaive greedy's mean value is above CSG's at cost levels "
+        f"{_levels_text(ng_better)} and not above it at {_levels_text(ng_worse)}. CSG "
+        "doubles every cost in its greedy score: that buys its guarantee "
+        "`f(S) - lam c(S) >= f(OPT)/2 - lam c(OPT)`, but on instances where a route's cost "
+        "is a sizeable share of its value it stops adding routes that are still worth "
+        "their cost, which naive greedy adds.\n")
+
+
+def _e1(records: list[dict[str, Any]], out: Path, footer: str,
+        sweep: list[dict[str, Any]] | None = None) -> Path:
     plt = _plt()
     d = np.array([r["ratio_dcsg"] for r in records], dtype=float)
     g = np.array([r["ratio_ng"] for r in records], dtype=float)
@@ -221,25 +210,40 @@ def _e1(records: list[dict[str, Any]], out: Path, footer: str) -> Path:
     _save(plt, fig, out, "e1_ratios.png")
 
     def stats(a: np.ndarray) -> list[str]:
+        a = a[~np.isnan(a)]
         return [f"{a.mean():.4f}", f"{np.median(a):.4f}", f"{a.std():.4f}", f"{a.min():.4f}",
                 f"{a.max():.4f}"]
 
+    optimum = ""
+    if "opt_csg" in records[0]:
+        rows = [[f"value({label}) / OPT" if key != "dcsg" else "relaxed(D-CSG) / OPT",
+                 *stats(np.array([r[f"opt_{key}"] for r in records], dtype=float))]
+                for key, label in _E1_ALGORITHMS]
+        better = float(np.mean(g > 1 + 1e-9))
+        optimum = ("\n\nAgainst the exact optimum (enumeration) on the same instances:\n\n" +
+                   _table(["ratio", "mean", "median", "std", "min", "max"], rows) +
+                   f"\n\nOn these costs naive greedy's value is above CSG's on "
+                   f"{better:.0%} of the instances (mean NG/CSG {g.mean():.3f}): the seed's "
+                   "\"NG is worse\" does not hold here; the cost sweep below shows where it "
+                   "holds.")
     r0 = records[0]
     page = out / "e1_algorithms.md"
     page.write_text(
         "# E1: D-CSG against CSG and naive greedy\n\n"
         f"{len(records)} random coverage instances (n = {r0['n']}, k = {r0['k']}, "
-        f"lam = {r0['lam']}), D-CSG at tau = {r0['tau']} in eval mode (no noise); "
+        f"lam = {r0['lam']}, costs `w_j = U(0.2, 0.8) f({{j}}) + 0.05`), D-CSG at "
+        f"tau = {r0['tau']} in eval mode (no noise); "
         f"{int((~keep).sum())} instances with CSG value <= 0 excluded.\n\n"
         "![ratios](figures/e1_ratios.png)\n\n" +
         _table(["ratio", "mean", "median", "std", "min", "max"],
                [["relaxed(D-CSG) / value(CSG)", *stats(d)], ["value(NG) / value(CSG)",
-                                                              *stats(g)]]) +
+                                                              *stats(g)]]) + optimum +
         "\n\nSingle-instance runtime (median per instance, then median over instances):\n\n" +
         _table(["CSG ms", "D-CSG forward ms", "D-CSG forward+backward ms",
                 "forward / CSG", "forward+backward / CSG"],
                [[f"{np.median(csg):.3f}", f"{np.median(fwd):.3f}", f"{np.median(fb):.3f}",
-                 f"{np.median(fwd / csg):.2f}", f"{np.median(fb / csg):.2f}"]]) + "\n" + footer)
+                 f"{np.median(fwd / csg):.2f}", f"{np.median(fb / csg):.2f}"]]) +
+        (_e1_sweep(sweep, out) if sweep else "\n") + footer)
     return page
 
 
@@ -409,13 +413,18 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> list
         ok = [r for r in rows if r["status"] == "ok"]
         footer = _footer(run_dir, rows)
         names = []
-        if ok:
-            pages.append(_e3(ok, out, footer))
+        if ok and len({r.get("noise") for r in ok}) > 1:
+            pages.append(noise_page(ok, out, footer, _save, _plt()))
+            store.export_csv(out / "noise_study.csv")
+            names.append(f"e3_{run_dir.name}")
+        elif ok:
+            pages.append(e3_page(ok, out, footer, _save, _plt()))
             pages.append(_runtime(ok, out, footer))
             store.export_csv(out / "results.csv")
             names.append(f"e3_{run_dir.name}")
         if "E1" in store.experiments():
-            pages.append(_e1(store.records("E1"), out, _footer(run_dir, [], "E1")))
+            pages.append(_e1(store.records("E1"), out, _footer(run_dir, [], "E1"),
+                             store.records("E1-sweep")))
             names.append("e1")
         if "E2" in store.experiments():
             pages.append(_e2(store.records("E2"), out, _footer(run_dir, [], "E2")))

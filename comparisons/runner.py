@@ -29,47 +29,92 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from comparisons.config import Cell, ConfigError, SweepConfig
 from comparisons.store import ResultStore
 
-__all__ = ["SweepResult", "manifest", "run_cell", "run_sweep", "write_experiment_manifest"]
+__all__ = ["SweepResult", "instance_file_name", "manifest", "run_cell", "run_sweep",
+           "write_experiment_manifest"]
 
 
 def _now() -> str:
     return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
 
 
+# The record fields a cell row keeps (beside its identity and status).
+_RECORD_COLUMNS = ("instance_seed", "noise", "decide", "reference", "regret", "seed_regret",
+                   "value", "reference_value", "abs_regret", "mse", "n_excluded", "n_samples",
+                   "scale", "train_seconds", "forward_ms", "backward_ms", "best_epoch",
+                   "best_val_value")
+
+
 def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
     """Run one E3 cell (``{"key", "params", "solver_options"}``) and return its store row.
 
     Never raises for a failing cell: the row carries ``status = "failed"`` and the error.
+    With ``cell["save_predictions"]`` the row also carries ``predictions`` (the test
+    split's arrays) and ``instance`` (the instance file's keys) for the driver to write.
     """
     import torch
 
-    from comparisons.experiments import e3_cell
+    from comparisons.experiments import e3_cell, loss_of, setting
+    from comparisons.instances import instance_dict
 
     params = dict(cell["params"])
     torch.set_num_threads(int(params.pop("threads", 1)))
     params.pop("experiment", None)
-    solver = params.pop("solver")
-    loss = "mse" if solver == "mse" else "dol"
+    save = bool(cell.get("save_predictions", False))
     base = {"cell_key": cell["key"], "experiment": "E3", "kind": params["kind"],
-            "solver": solver, "loss": loss, "model": params["model"],
-            "n_train": params["n_train"], "seed": params["seed"],
+            "solver": params["solver"], "loss": loss_of(params["solver"]),
+            "model": params["model"], "n_train": params["n_train"], "seed": params["seed"],
             "params": {"params": cell["params"], "solver_options": cell["solver_options"]},
             "started_at": _now()}
     try:
-        record = e3_cell(loss=loss, solver=None if loss == "mse" else solver,
-                         solver_options=cell["solver_options"], **params)
+        record = e3_cell(solver_options=cell["solver_options"], return_predictions=save,
+                         **params)
+        extra: dict[str, Any] = {}
+        if save:
+            problem, cost_map = setting(params["kind"], params["n"], params["k"],
+                                        float(params["lam"]), params["d"], params["degree"],
+                                        float(params["noise"]), params["instance_seed"])
+            # The instance's costs: the expected costs at the mean context z = 0.
+            w0 = cost_map.mean(np.zeros((1, cost_map.d)))[0]
+            extra = {"predictions": record["predictions"],
+                     "instance": instance_dict(problem, w0)}
     except Exception as err:  # a failing cell is recorded; the sweep goes on
         tail = traceback.format_exc(limit=-3)
         return {**base, "status": "failed", "error": f"{type(err).__name__}: {err}\n{tail}",
                 "finished_at": _now()}
-    keep = {k: record[k] for k in ("regret_mean", "regret_median", "regret_std",
-                                   "abs_regret", "mse", "n_excluded", "n_samples",
-                                   "train_seconds", "forward_ms", "backward_ms",
-                                   "best_epoch", "best_val_regret")}
-    return {**base, **keep, "status": "ok", "error": None, "finished_at": _now()}
+    keep = {k: record[k] for k in _RECORD_COLUMNS}
+    return {**base, **keep, "status": "ok", "error": None, "finished_at": _now(), **extra}
+
+
+def instance_file_name(params: dict[str, Any]) -> str:
+    """The file under ``RUN_DIR/instances/`` of a cell's instance (one per instance)."""
+    return (f"{params['kind']}-n{params['n']}-k{params['k']}-lam{params['lam']:g}"
+            f"-d{params['d']}-degree{params['degree']}-noise{params['noise']:g}"
+            f"-instance{params['instance_seed']}.json")
+
+
+def _write_predictions(run_dir: Path, row: dict[str, Any]) -> None:
+    """``predictions/<cell_key>.npz`` and the instance file it names (atomically)."""
+    preds, instance = row.pop("predictions", None), row.pop("instance", None)
+    if preds is None or instance is None:
+        return
+    name = instance_file_name(row["params"]["params"])
+    path = run_dir / "instances" / name
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(instance))
+        os.replace(tmp, path)
+    folder = run_dir / "predictions"
+    folder.mkdir(exist_ok=True)
+    tmp = folder / f"{row['cell_key']}.tmp.npz"
+    np.savez(tmp, w_hat=preds["w_hat"], w=preds["w"], mu=preds["mu"],
+             instance=np.array(name))
+    os.replace(tmp, folder / f"{row['cell_key']}.npz")
 
 
 # ----------------------------------------------------------------- executors
@@ -221,12 +266,14 @@ def run_sweep(config: SweepConfig, run_dir: str | Path, *,
         todo = [c for c in cells if c.key not in done]
         result = SweepResult(total=len(cells), skipped=len(cells) - len(todo))
         by_key = {c.key: c for c in todo}
-        items = [{"key": c.key, "params": c.params, "solver_options": c.solver_options}
-                 for c in todo]
+        save = bool(config.run.get("save_predictions", False))
+        items = [{"key": c.key, "params": c.params, "solver_options": c.solver_options,
+                  "save_predictions": save} for c in todo]
         stream = EXECUTORS[config.run["executor"]](run_cell, items, config)
         if progress is not None:
             stream = progress(stream, todo, config.run["executor"] == "local")
         for row in stream:
+            _write_predictions(run_dir, row)  # before the row: a stored row has its file
             store.write_cell(row)
             result.ran += 1
             cell = by_key[row["cell_key"]]

@@ -5,9 +5,12 @@ Two-stage: minimize ``||h_theta(z) - w||^2``. DOL: minimize the decision loss
     L(theta) = -( F(x_hat) - lam * w.x_hat ),   x_hat = solver(h_theta(z)),
 
 the second term of the seed's loss ``g(x*(w), w) - g(x_hat, w)`` (the first does not
-depend on theta), optionally plus ``mse_weight * MSE``. Every epoch the validation
-regret (discrete CSG on predictions, scored with true costs) is measured and the
-best epoch's weights are kept (model selection by validation regret).
+depend on theta), optionally plus ``mse_weight * MSE``. Model selection, for every loss:
+before training (epoch 0) and after every epoch, the validation split's mean realized
+decision value ``g(S(w_hat), w_val)`` is measured (``S`` the deciding rule, CSG by
+default; observed validation costs, an unbiased estimate since ``g`` is linear in ``w``)
+and the weights of the best epoch are kept. Epoch 0 is a candidate: a model that
+training only makes worse is returned untrained.
 
 Reference: the seed, Section "Problem Formulation" and Fig. 2; Wilder, Dilkina, Tambe,
 "Melding the data-decisions pipeline", AAAI 2019.
@@ -26,11 +29,11 @@ import torch
 from torch import nn
 
 from comparisons.data import Dataset
-from comparisons.metrics import regret
+from comparisons.metrics import check_decide, decide
 from relax.validation import check_positive_int, check_real
 from solvers import Problem, Solver, make, options_of
 
-__all__ = ["History", "TrainingDivergedError", "predict", "train"]
+__all__ = ["History", "TrainingDivergedError", "predict", "train", "validation_value"]
 
 LOSSES = ("mse", "dol")
 
@@ -44,9 +47,9 @@ class History:
     """What happened during training (one entry per epoch where a list)."""
 
     train_loss: list[float] = field(default_factory=list)
-    val_regret: list[float] = field(default_factory=list)
+    val_value: list[float] = field(default_factory=list)  # epoch 0 (untrained) first
     best_epoch: int = 0
-    best_val_regret: float = math.inf
+    best_val_value: float = -math.inf
     train_seconds: float = 0.0
     forward_ms: float = 0.0  # mean solver forward time per batch (DOL only)
     backward_ms: float = 0.0  # mean backward time per batch
@@ -67,6 +70,13 @@ def predict(model: nn.Module, z: torch.Tensor) -> torch.Tensor:
     return out
 
 
+@torch.no_grad()
+def validation_value(problem: Problem, w: torch.Tensor, w_hat: torch.Tensor,
+                     decide_rule: str = "csg") -> float:
+    """Mean realized decision value ``g(S(w_hat), w)`` (the model-selection score)."""
+    return float(problem.value(decide(problem, w_hat, decide_rule), w.double()).mean())
+
+
 def _check_finite(t: torch.Tensor, what: str, epoch: int) -> None:
     if not bool(torch.isfinite(t).all()):
         raise TrainingDivergedError(
@@ -77,9 +87,9 @@ def _check_finite(t: torch.Tensor, what: str, epoch: int) -> None:
 def train(model: nn.Module, data: Dataset, problem: Problem, loss: str = "mse",
           solver: str | Solver | None = None, *, epochs: int = 30, batch_size: int = 32,
           lr: float = 1e-2, seed: int = 0, mse_weight: float = 0.0,
-          solver_options: dict[str, Any] | None = None,
+          solver_options: dict[str, Any] | None = None, decide_rule: str = "csg",
           on_epoch: Callable[[int, History], None] | None = None) -> History:
-    """Fit ``model`` on ``data.train`` and keep the epoch with the best validation regret.
+    """Fit ``model`` on ``data.train``; keep the epoch with the best validation decisions.
 
     Args:
         model: maps contexts ``(B, d)`` to non-negative costs ``(B, n)``.
@@ -91,6 +101,8 @@ def train(model: nn.Module, data: Dataset, problem: Problem, loss: str = "mse",
             noise of a solver given by name unless ``solver_options`` sets its ``seed``.
         mse_weight: weight of an MSE term added to the DOL loss.
         solver_options: options for ``make(solver, problem, ...)`` when ``solver`` is a name.
+        decide_rule: the discrete rule whose validation decisions select the epoch
+            (``"csg"``, ``"greedy"`` or ``"exact"``).
         on_epoch: called after every epoch with ``(epoch, history)`` (progress bars).
     """
     if loss not in LOSSES:
@@ -99,6 +111,7 @@ def train(model: nn.Module, data: Dataset, problem: Problem, loss: str = "mse",
     batch_size = check_positive_int(batch_size, "batch_size")
     lr = check_real(lr, "lr", minimum=0.0, strict=True)
     mse_weight = check_real(mse_weight, "mse_weight", minimum=0.0)
+    check_decide(decide_rule, problem.n)
     layer: Solver | None = None
     if loss == "dol":
         if solver is None:
@@ -130,10 +143,10 @@ def train(model: nn.Module, data: Dataset, problem: Problem, loss: str = "mse",
     def validate(epoch: int) -> None:
         pred = predict(model, data.val.z)
         _check_finite(pred, "the validation prediction", epoch)
-        val = regret(problem, data.val.w, pred).regret_mean
-        history.val_regret.append(val)
-        if val < history.best_val_regret:
-            history.best_val_regret, history.best_epoch = val, epoch
+        val = validation_value(problem, data.val.w, pred, decide_rule)
+        history.val_value.append(val)
+        if val > history.best_val_value:  # ties keep the earlier epoch
+            history.best_val_value, history.best_epoch = val, epoch
             best_state.update(copy.deepcopy(model.state_dict()))
 
     validate(0)

@@ -97,8 +97,11 @@ class _TargetProducts(SetFunction):
     targets some element touches) meet the ``(n, m')`` incidence in one sparse product.
 
     ``incremental_threshold``: ``greedy_state`` updates gains incrementally from this many
-    (batch rows x padded entries) on; below it, re-evaluating is cheaper than the update's
-    bookkeeping (a per-instance attribute may override it).
+    (batch rows x padded entries) on, for ground sets of ``incremental_min_elements`` or
+    more; below either, re-evaluating is cheaper than the update's bookkeeping (a
+    per-instance attribute may override them). Measured with CSG, k = n/2 up to 10,
+    batches of 1 to 1,024 rows: at n = 15 re-evaluating is 1-3.7x faster at every batch; at
+    n = 100 the two are within 0.5-1.6x; at n = 1,000 the update is 2-7x faster.
     """
 
     has_closed_form_vjp = True
@@ -107,6 +110,7 @@ class _TargetProducts(SetFunction):
     # Coefficients are all 1 (weighted coverage): the factors skip a multiplication.
     _unit_coeffs = False
     incremental_threshold = 1 << 14
+    incremental_min_elements = 64
 
     def __init__(self, elements: np.ndarray, targets: np.ndarray, coeffs: np.ndarray,
                  n: int, m: int, weights: np.ndarray) -> None:
@@ -376,7 +380,8 @@ class _TargetProducts(SetFunction):
     def greedy_state(self, like: torch.Tensor) -> GreedyState:
         """Incremental marginal gains for large batches (see :class:`CoverageGreedyState`)."""
         rows = math.prod(like.shape[:-1])
-        if rows * self._segments.padded_size() >= self.incremental_threshold:
+        if (self.n >= self.incremental_min_elements
+                and rows * self._segments.padded_size() >= self.incremental_threshold):
             return CoverageGreedyState(self, like)
         return GreedyState(self, like)
 

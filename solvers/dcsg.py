@@ -305,8 +305,18 @@ def fused_max_rows(f: Any) -> int:
     is shared by the rows of a batch. Measured with D-CSG forward + backward (k = 10,
     float32, 10^4 and 10^5 incidences): compiled 7x and 10x faster at 1 row, 1.5x and 2.6x
     at 16 rows, 0.9x and 1.9x at 64; so up to 32 rows, or one row per 1,000 incidences.
+    Small functions (the E3 instances: 412 incidences, k = 5) keep the kernels' lead only
+    to about 8 rows (2.4x at 1 row, 1.4x at 8; 0.6-0.7x at 16-32), so below 10^4
+    incidences the limit is 8 rows.
     """
-    return max(32, getattr(f, "nnz", 0) // 1000)
+    nnz = getattr(f, "nnz", 0)
+    if nnz < _FUSED_LARGE_NNZ:
+        return _FUSED_SMALL_ROWS
+    return max(32, nnz // 1000)
+
+
+_FUSED_LARGE_NNZ = 10_000
+_FUSED_SMALL_ROWS = 8
 
 
 def fused_obstacle(problem: Problem, w: torch.Tensor) -> str | None:

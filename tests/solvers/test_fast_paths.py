@@ -23,8 +23,9 @@ GREEDY_MODES = [  # (cost_scale, distorted, stop): CSG, naive greedy, distorted 
 
 
 def _forced_incremental(f: relax.SetFunction) -> relax.SetFunction:
-    # The coverage state switches on above a size threshold; tests use small instances.
+    # The coverage state switches on above size thresholds; tests use small instances.
     f.incremental_threshold = 0
+    f.incremental_min_elements = 0
     return f
 
 

@@ -1,0 +1,222 @@
+"""The E3 pages: regret with confidence intervals, paired differences to MSE, references.
+
+``e3_page`` writes ``e3_regret.md`` (one section per model) and ``noise_page`` writes
+``noise_study.md`` for a run whose grid spans several noise levels; ``summary_table`` is
+what ``diffsub compare`` prints. Every figure is mean regret with its 95% confidence
+interval over replicates (data seed x instance seed); see :mod:`comparisons.statistics`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from comparisons.experiments import REFERENCES
+from comparisons.statistics import Interval, group_rows, mean_interval, paired_difference
+
+__all__ = ["METRIC_TEXT", "e3_page", "noise_page", "solver_order", "summary_table"]
+
+Rows = list[dict[str, Any]]
+
+METRIC_TEXT = (
+    "**Regret** is `sum_i [g(S*_i, mu_i) - g(S(w_hat_i), mu_i)] / sum_i |g(S*_i, mu_i)|` "
+    "over the test split: the decisions `S` of the deciding rule on predicted costs, scored "
+    "with the expected costs `mu(z)` (the cost map without its noise) against the reference "
+    "decision `S*` on `mu`. It is signed and a ratio of sums (PyEPO's normalized regret); "
+    "lower is better, 0 is the reference, and a negative value beats it.")
+SEED_TEXT = (
+    "The seed's metric `|g(S_csg(w), w) - g(S_csg(w_hat), w)| / g(S_csg(w), w)` on noisy "
+    "test costs, for comparison: it takes CSG on the true costs as the best decision, so a "
+    "decision that beats CSG counts as regret (the absolute value), and its floor is the "
+    "test noise; it is not monotone in decision quality.")
+REFERENCE_TEXT = (
+    "References: `oracle` decides on the expected costs themselves, `constant` on the "
+    "training costs' mean, and `mse-scaled` on the `mse` model's predictions times one "
+    "scalar chosen on the validation split by realized decision value: it separates "
+    "\"learned to undo CSG's doubled cost term\" from learning the cost structure.")
+
+
+def solver_order(solvers: set[str]) -> list[str]:
+    """``mse``, then the references, then the DOL solvers alphabetically."""
+    rank = {"mse": 0, **{r: 1 + i for i, r in enumerate(REFERENCES)}}
+    return sorted(solvers, key=lambda s: (rank.get(s, len(rank) + 1), s))
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _label(solver: str) -> str:
+    if solver == "mse":
+        return "two-stage (MSE)"
+    return solver if solver in REFERENCES else f"DOL: {solver}"
+
+
+_REF_STYLE = {"oracle": ("k", "--"), "constant": ("0.5", ":"), "mse-scaled": ("C7", "-.")}
+
+
+def _grid_tables(rows: Rows, solvers: list[str], sizes: list[int]
+                 ) -> tuple[list[list[str]], list[list[str]], list[list[str]]]:
+    """Per n_train: regret intervals, paired differences to mse, the seed's metric."""
+    regret, paired, seed = [], [], []
+    by_size = group_rows(rows, "n_train")
+    for n_train in sizes:
+        group = by_size.get((n_train,), [])
+        per = group_rows(group, "solver")
+        regret.append([str(n_train)] + [
+            mean_interval(r["regret"] for r in per.get((s,), [])).format() for s in solvers])
+        seed.append([str(n_train)] + [
+            mean_interval(r["seed_regret"] for r in per.get((s,), [])).format()
+            for s in solvers])
+        paired.append([str(n_train)] + [
+            paired_difference(group, s).format(mark=True) for s in solvers if s != "mse"])
+    return regret, paired, seed
+
+
+def _draw(ax: Any, rows: Rows, solvers: list[str], sizes: list[int], title: str) -> None:
+    for s in solvers:
+        stats = [mean_interval(r["regret"] for r in rows
+                               if r["solver"] == s and r["n_train"] == n) for n in sizes]
+        mean = np.array([i.mean for i in stats])
+        low = np.array([i.low for i in stats])
+        high = np.array([i.high for i in stats])
+        color, style = _REF_STYLE.get(s, (None, "-"))
+        line, = ax.plot(sizes, mean, marker="o" if s not in REFERENCES else None,
+                        linestyle=style, color=color, label=_label(s))
+        ax.fill_between(sizes, low, high, alpha=0.12, color=line.get_color())
+    ax.axhline(0, color="k", lw=0.5)
+    ax.set_xscale("log")
+    ax.set_xlabel("training samples")
+    ax.set_ylabel("test regret (95% CI)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+
+
+def _section(rows: Rows, solvers: list[str], sizes: list[int]) -> str:
+    regret, paired, seed = _grid_tables(rows, solvers, sizes)
+    replicates = {s: len({(r["seed"], r.get("instance_seed")) for r in rows
+                          if r["solver"] == s}) // max(1, len(sizes)) for s in solvers}
+    counts = ", ".join(f"{s} {c}" for s, c in replicates.items())
+    return ("### Regret\n\n" + _table(["n_train", *solvers], regret) +
+            f"\n\nMean [95% CI] over replicates (data seed x instance seed) per cell; "
+            f"replicates per n_train: {counts}.\n\n"
+            "### Paired difference to two-stage MSE\n\n" +
+            _table(["n_train", *[s for s in solvers if s != "mse"]], paired) +
+            "\n\n`regret(solver) - regret(mse)` on the same data, mean [95% CI] over shared "
+            "replicates; negative is better than MSE; `*` marks an interval that excludes "
+            "0.\n\n### The seed's metric\n\n" + _table(["n_train", *solvers], seed) +
+            f"\n\n{SEED_TEXT}\n")
+
+
+def _settings(rows: Rows) -> str:
+    r0 = rows[0]
+    params = r0["params"]["params"] if isinstance(r0.get("params"), dict) else {}
+    reference = sorted({r.get("reference") or "?" for r in rows})
+    decide = sorted({r.get("decide") or "?" for r in rows})
+    noise = sorted({r.get("noise") for r in rows if r.get("noise") is not None})
+    text = (f"Decisions by `{', '.join(decide)}`; reference decision `S*`: "
+            f"{', '.join(reference)} on `mu`")
+    if params:
+        text += (f"; {params.get('kind')} instances with n = {params.get('n')}, "
+                 f"k = {params.get('k')}, lam = {params.get('lam')}, "
+                 f"{params.get('epochs')} epochs")
+    if noise:
+        text += f"; training noise {', '.join(f'{v:g}' for v in noise)}"
+    return text + "."
+
+
+def e3_page(rows: Rows, out: Path, footer: str, save: Callable[..., None], plt: Any,
+            preamble: str = "") -> Path:
+    """``e3_regret.md`` and ``figures/e3_regret.png`` for a single-noise run."""
+    models = sorted({r["model"] for r in rows})
+    solvers = solver_order({r["solver"] for r in rows})
+    fig, axes = plt.subplots(1, len(models), figsize=(6 * len(models), 4.2), squeeze=False)
+    sections = []
+    for ax, model in zip(axes[0], models, strict=True):
+        rows_m = [r for r in rows if r["model"] == model]
+        sizes = sorted({r["n_train"] for r in rows_m})
+        present = [s for s in solvers if any(r["solver"] == s for r in rows_m)]
+        _draw(ax, rows_m, present, sizes, model)
+        sections.append(f"## {model}\n\n" + _section(rows_m, present, sizes))
+    save(plt, fig, out, "e3_regret.png")
+    page = out / "e3_regret.md"
+    page.write_text("# E3: decision regret vs training-set size\n\n" + METRIC_TEXT + " " +
+                    REFERENCE_TEXT + "\n\n" + _settings(rows) + "\n\n" + preamble +
+                    "![regret vs samples](figures/e3_regret.png)\n\n" + "\n".join(sections)
+                    + footer)
+    return page
+
+
+def noise_page(rows: Rows, out: Path, footer: str, save: Callable[..., None], plt: Any,
+               preamble: str = "") -> Path:
+    """``noise_study.md`` and ``figures/noise_study.png``: regret against training noise."""
+    noises = sorted({r["noise"] for r in rows})
+    sizes = sorted({r["n_train"] for r in rows})
+    solvers = solver_order({r["solver"] for r in rows})
+    fig, axes = plt.subplots(1, len(sizes), figsize=(6 * len(sizes), 4.2), squeeze=False)
+    sections = []
+    for ax, n_train in zip(axes[0], sizes, strict=True):
+        group = [r for r in rows if r["n_train"] == n_train]
+        body, paired = [], []
+        for noise in noises:
+            at = [r for r in group if r["noise"] == noise]
+            body.append([f"{noise:g}"] + [mean_interval(
+                r["regret"] for r in at if r["solver"] == s).format() for s in solvers])
+            paired.append([f"{noise:g}"] + [paired_difference(at, s).format(mark=True)
+                                            for s in solvers if s != "mse"])
+        for s in solvers:
+            stats = [mean_interval(r["regret"] for r in group
+                                   if r["solver"] == s and r["noise"] == v) for v in noises]
+            color, style = _REF_STYLE.get(s, (None, "-"))
+            line, = ax.plot(noises, [i.mean for i in stats], linestyle=style, color=color,
+                            marker="o" if s not in REFERENCES else None, label=_label(s))
+            ax.fill_between(noises, [i.low for i in stats], [i.high for i in stats],
+                            alpha=0.12, color=line.get_color())
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_xlabel("training noise (half-width of the multiplicative noise)")
+        ax.set_ylabel("test regret (95% CI)")
+        ax.set_title(f"n_train = {n_train}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=2)
+        sections.append(f"## n_train = {n_train}\n\n### Regret\n\n" +
+                        _table(["noise", *solvers], body) +
+                        "\n\n### Paired difference to two-stage MSE\n\n" +
+                        _table(["noise", *[s for s in solvers if s != "mse"]], paired) +
+                        "\n\nMean [95% CI] over seeds; `*`: the interval excludes 0.\n")
+    save(plt, fig, out, "noise_study.png")
+    page = out / "noise_study.md"
+    page.write_text("# Noise study: regret against the training data's noise\n\n" +
+                    METRIC_TEXT + " Test decisions are always scored on the expected costs, "
+                    "so the noise reaches a model only through its training and validation "
+                    "data. " + REFERENCE_TEXT + "\n\n" + _settings(rows) + "\n\n" + preamble
+                    + "![regret vs noise](figures/noise_study.png)\n\n" +
+                    "\n".join(sections) + footer)
+    return page
+
+
+def summary_table(rows: Rows) -> str:
+    """Regret mean [95% CI] per (model, n_train) x solver (what ``compare`` prints)."""
+    ok = [r for r in rows if r["status"] == "ok"]
+    if not ok:
+        return "no finished cells"
+    solvers = solver_order({r["solver"] for r in ok})
+    body = []
+    for (model, noise, n_train), group in sorted(group_rows(ok, "model", "noise",
+                                                            "n_train").items()):
+        per = group_rows(group, "solver")
+        body.append([model, f"{noise:g}", str(n_train)] + [
+            mean_interval(r["regret"] for r in per.get((s,), [])).format() for s in solvers])
+    return ("test regret against the best decision on expected costs, mean [95% CI]:\n" +
+            _table(["model", "noise", "n_train", *solvers], body))
+
+
+def interval_of(rows: Rows, **where: Any) -> Interval:
+    """The regret interval of the rows matching ``where`` (for pages that cite a cell)."""
+    return mean_interval(r["regret"] for r in rows
+                         if all(r.get(k) == v for k, v in where.items()))
