@@ -225,10 +225,10 @@ def test_same_seed_gives_bitwise_identical_cells() -> None:
     from comparisons.experiments import e3_cell
 
     kwargs = {"n_train": 20, "n_val": 20, "n_test": 30, "epochs": 2, "n": 5, "k": 2, "d": 3,
-              "loss": "dol", "solver": "dcsg", "seed": 3}
+              "solver": "dcsg", "seed": 3}
     a, b = e3_cell(**kwargs), e3_cell(**kwargs)
-    keys = ["regret_mean", "regret_median", "regret_std", "abs_regret", "mse", "n_excluded",
-            "best_epoch", "best_val_regret"]
+    keys = ["regret", "seed_regret", "value", "abs_regret", "mse", "n_excluded",
+            "best_epoch", "best_val_value"]
     assert [a[k] for k in keys] == [b[k] for k in keys]
     c = e3_cell(**{**kwargs, "seed": 4})
     assert [a[k] for k in keys] != [c[k] for k in keys]

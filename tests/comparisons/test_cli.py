@@ -29,7 +29,7 @@ def diffsub(*args: str, cwd: Path | None = None, timeout: float = 300
 
 def rows(run_dir: Path) -> list[tuple]:
     with sqlite3.connect(run_dir / "results.sqlite") as conn:
-        return conn.execute("SELECT cell_key, solver, seed, status, regret_mean, mse "
+        return conn.execute("SELECT cell_key, solver, seed, status, regret, mse "
                             "FROM cells ORDER BY cell_key").fetchall()
 
 
@@ -52,7 +52,7 @@ def test_tiny_grid_end_to_end_and_resume(tmp_path: Path) -> None:
     assert out.returncode == 0, out.stderr
     got = rows(run)
     assert len(got) == 4 and all(r[3] == "ok" for r in got)
-    assert "| model | n_train | mse | dcsg |" in out.stdout
+    assert "| model | noise | n_train | mse | dcsg |" in out.stdout
     assert (run / "report" / "e3_regret.md").exists()
     assert (run / "report" / "figures" / "e3_regret.png").exists()
     manifest = json.loads((run / "manifest.json").read_text())
@@ -80,6 +80,8 @@ def test_tiny_grid_end_to_end_and_resume(tmp_path: Path) -> None:
     ("solver = 'dcsg'\n[solver_options.dcsg]\ntau = -1.0\n", "tau"),
     ("solver = 'dcsg'\n[solver_options.dcsg]\ntemperature = 1.0\n", "temperature"),
     ("solver = [\n", "TOML"),
+    ("decide = 'lp'\n", "decide"),
+    ("decide = 'exact'\nn = 30\n", "decide"),
 ])
 def test_config_errors_are_usage_errors(tmp_path: Path, toml: str, needle: str) -> None:
     cfg = tmp_path / "bad.toml"
@@ -224,7 +226,8 @@ def test_solve_refuses_pickles_and_malformed_files(tmp_path: Path) -> None:
 
 def test_experiments_e1_e2_and_their_report(tmp_path: Path) -> None:
     run = tmp_path / "exp"
-    e1 = diffsub("experiment", "e1", "--instances", "3", "--run-dir", str(run))
+    e1 = diffsub("experiment", "e1", "--instances", "3", "--sweep-instances", "2",
+                 "--run-dir", str(run))
     assert e1.returncode == 0, e1.stderr
     e2 = diffsub("experiment", "e2", "--n-train", "40", "--epochs", "3", "--seeds", "2",
                  "--run-dir", str(run))
@@ -235,6 +238,9 @@ def test_experiments_e1_e2_and_their_report(tmp_path: Path) -> None:
         assert "| " in text and "git commit" in text
     assert (run / "report" / "figures" / "e2_boundaries.png").exists()
     assert (run / "report" / "figures" / "e1_ratios.png").exists()
+    e1_page = (run / "report" / "e1_algorithms.md").read_text()
+    assert "Cost sweep" in e1_page and "/ OPT" in e1_page
+    assert (run / "report" / "figures" / "e1_cost_sweep.png").exists()
     e2_page = (run / "report" / "e2_qualitative.md").read_text()
     assert "## Across 2 seeds" in e2_page and "Seed 0:" in e2_page
     manifest = json.loads((run / "report" / "manifests" / "e2.json").read_text())

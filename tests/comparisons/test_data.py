@@ -74,6 +74,28 @@ def test_datasets_reproducible_and_seed_dependent(problem: Problem) -> None:
     assert not torch.equal(a.train.z[:10], a.val.z)
 
 
+def test_training_sets_nest_and_other_splits_ignore_n_train(problem: Problem) -> None:
+    cm = make_cost_map(problem, d=4, seed=0, calibration_samples=200)
+    small, large = (make_dataset(cm, size, n_val=15, n_test=25, seed=2) for size in (50, 100))
+    assert torch.equal(small.train.z, large.train.z[:50])
+    assert torch.equal(small.train.w, large.train.w[:50])
+    assert torch.equal(small.train.mu, large.train.mu[:50])
+    for split in ("val", "test"):
+        a, b = getattr(small, split), getattr(large, split)
+        assert torch.equal(a.z, b.z) and torch.equal(a.w, b.w) and torch.equal(a.mu, b.mu)
+    # mu is the noiseless map: the observed costs scatter around it.
+    torch.testing.assert_close(large.test.mu.double(),
+                               torch.from_numpy(cm.mean(large.test.z.double().numpy())),
+                               rtol=1e-6, atol=0)
+    assert not torch.equal(large.test.w, large.test.mu)
+
+
+def test_calibration_does_not_depend_on_the_noise(problem: Problem) -> None:
+    a, b = (make_cost_map(problem, d=4, noise=v, seed=0, calibration_samples=200)
+            for v in (0.0, 0.5))
+    np.testing.assert_array_equal(a.scale, b.scale)
+
+
 def test_dataset_and_cost_map_bad_arguments(problem: Problem) -> None:
     with pytest.raises(ValueError, match="noise"):
         make_cost_map(problem, noise=1.0)

@@ -4,9 +4,21 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
-from comparisons.experiments import E2_BOUNDARY, e1_algorithms, e2_qualitative, e3_cell
+from comparisons.experiments import (
+    E2_BOUNDARY,
+    SCALES,
+    best_scale,
+    e1_algorithms,
+    e1_cost_sweep,
+    e2_qualitative,
+    e3_cell,
+    setting,
+)
+from comparisons.data import make_dataset
+from comparisons.training import validation_value
 
 
 def test_e1_records() -> None:
@@ -18,6 +30,23 @@ def test_e1_records() -> None:
                 "dcsg_forward_backward_ms"} <= set(r)
         assert math.isnan(r["ratio_dcsg"]) or 0 < r["ratio_dcsg"] <= 1.5
         assert r["csg_ms"] > 0
+        # Nothing discrete beats the exact optimum.
+        for key in ("opt_csg", "opt_greedy", "opt_distorted_greedy"):
+            assert math.isnan(r[key]) or r[key] <= 1 + 1e-12
+
+
+def test_e1_cost_sweep_levels_and_ratios() -> None:
+    recs = e1_cost_sweep(levels=(0.05, 1.0), instances=3, n=6, k=3)
+    assert len(recs) == 6 and {r["level"] for r in recs} == {0.05, 1.0}
+    for r in recs:
+        assert r["value_exact"] >= max(r["value_csg"], r["value_greedy"]) - 1e-12
+        if r["value_csg"] > 0:
+            assert r["csg_greedy"] == pytest.approx(r["value_greedy"] / r["value_csg"])
+        else:
+            assert math.isnan(r["csg_greedy"])
+    # At a tiny cost level both greedy rules see almost the same scores.
+    cheap = [r for r in recs if r["level"] == 0.05]
+    assert all(r["opt_csg"] > 0.9 for r in cheap)
 
 
 def test_e2_records_and_boundaries() -> None:
@@ -32,10 +61,59 @@ def test_e2_records_and_boundaries() -> None:
         assert r["regret_exact"] >= -1e-12
 
 
-@pytest.mark.parametrize("loss,solver", [("mse", None), ("dol", "dcsg")])
-def test_e3_cell_record(loss: str, solver: str | None) -> None:
-    rec = e3_cell(n_train=30, n_val=30, n_test=40, epochs=2, loss=loss, solver=solver,
-                  n=6, k=3, d=3, model="nn1")
+TINY = {"n_train": 30, "n_val": 30, "n_test": 40, "epochs": 2, "n": 6, "k": 3, "d": 3,
+        "model": "nn1"}
+
+
+@pytest.mark.parametrize("solver", ["mse", "dcsg", "oracle", "constant", "mse-scaled"])
+def test_e3_cell_record(solver: str) -> None:
+    rec = e3_cell(solver=solver, **TINY)
     assert rec["experiment"] == "E3" and rec["n_samples"] == 40
-    assert rec["solver"] == (solver or "mse")
-    assert 0 <= rec["regret_mean"] < 10 and rec["train_seconds"] > 0
+    assert rec["solver"] == solver and rec["reference"] == "exact" and rec["decide"] == "csg"
+    assert -1 < rec["regret"] < 10 and 0 <= rec["seed_regret"] < 10
+    assert rec["reference_value"] >= rec["value"] - 1e-9
+    if solver in ("oracle", "constant"):
+        assert rec["train_seconds"] == 0 and rec["best_val_value"] is None
+    else:
+        assert rec["train_seconds"] > 0 and rec["best_val_value"] is not None
+
+
+def test_oracle_with_exact_decisions_has_zero_regret() -> None:
+    rec = e3_cell(solver="oracle", decide="exact", **TINY)
+    assert rec["regret"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_mse_scaled_is_mse_times_the_validation_best_scale() -> None:
+    plain = e3_cell(solver="mse", return_predictions=True, **TINY)
+    scaled = e3_cell(solver="mse-scaled", return_predictions=True, **TINY)
+    c = scaled["scale"]
+    assert c in SCALES
+    np.testing.assert_allclose(scaled["predictions"]["w_hat"],
+                               c * plain["predictions"]["w_hat"], rtol=1e-6)
+    # The chosen scale is the best one on validation, so at least as good as 1 there.
+    problem, cost_map = setting("coverage", 6, 3, 1.0, 3, 4, 0.5, 0)
+    data = make_dataset(cost_map, 30, n_val=30, n_test=40, seed=0)
+    fake = data.val.w.mean(0).expand_as(data.val.w)
+    best = best_scale(problem, data.val.w, fake)
+    assert validation_value(problem, data.val.w, best * fake) >= \
+        validation_value(problem, data.val.w, fake)
+
+
+def test_predictions_reproduce_the_record() -> None:
+    import torch
+
+    from comparisons.metrics import evaluate
+
+    rec = e3_cell(solver="dcsg", return_predictions=True, **TINY)
+    p = rec["predictions"]
+    assert all(v.dtype == np.float64 and v.shape == (40, 6) for v in p.values())
+    problem, _ = setting("coverage", 6, 3, 1.0, 3, 4, 0.5, 0)
+    again = evaluate(problem, torch.from_numpy(p["w_hat"]), torch.from_numpy(p["mu"]),
+                     torch.from_numpy(p["w"]))
+    assert again.regret == rec["regret"] and again.seed_regret == rec["seed_regret"]
+
+
+def test_every_n_train_sees_the_same_test_set() -> None:
+    a = e3_cell(solver="oracle", **{**TINY, "n_train": 10})
+    b = e3_cell(solver="oracle", **{**TINY, "n_train": 40})
+    assert a["regret"] == b["regret"] and a["reference_value"] == b["reference_value"]

@@ -51,11 +51,65 @@ def test_int_given_for_float_is_accepted_and_bool_for_int_is_not() -> None:
         load_config(None, {"n_train": []})
 
 
+def test_solver_grid_narrows_one_solvers_cells() -> None:
+    cfg = load_config(None, {"solver": ["mse", "lp"], "seed": [0, 1, 2], "n_train": [10, 20],
+                             "solver_grid": {"lp": {"seed": [0, 1], "n_train": 10}}})
+    lp = [c for c in cfg.cells() if c.params["solver"] == "lp"]
+    mse = [c for c in cfg.cells() if c.params["solver"] == "mse"]
+    assert len(mse) == 6 and len(lp) == 2
+    assert {(c.params["seed"], c.params["n_train"]) for c in lp} == {(0, 10), (1, 10)}
+    assert cfg.identity()["solver_grid"] == {"lp": {"seed": [0, 1], "n_train": [10]}}
+    for bad, needle in (({"dcsg": {"seed": [0]}}, "solver_grid.dcsg"),
+                        ({"lp": {"seed": [7]}}, "solver_grid.lp.seed"),
+                        ({"lp": {"colour": [1]}}, "solver_grid.lp.colour"),
+                        ({"lp": {"solver": ["mse"]}}, "solver_grid.lp.solver")):
+        with pytest.raises(ConfigError, match=needle):
+            load_config(None, {"solver": ["mse", "lp"], "seed": [0, 1], "solver_grid": bad})
+
+
+def test_references_and_deciding_rules_are_validated() -> None:
+    cfg = load_config(None, {"solver": ["mse", "oracle", "constant", "mse-scaled"],
+                             "decide": ["csg", "greedy", "exact"]})
+    assert len(cfg.cells()) == 12
+    with pytest.raises(ConfigError, match="decide"):
+        load_config(None, {"decide": "lp"})
+    with pytest.raises(ConfigError, match="decide.*n <= 25"):
+        load_config(None, {"decide": "exact", "n": 26})
+    with pytest.raises(ConfigError, match="solver"):
+        load_config(None, {"solver": "oracles"})
+
+
+def test_saved_predictions_reproduce_the_stored_regret(tmp_path: Path) -> None:
+    import numpy as np
+    import torch
+
+    from comparisons.instances import load_instance
+    from comparisons.metrics import evaluate
+
+    cfg = load_config(None, {"solver": ["mse", "oracle", "dcsg"], "save_predictions": True,
+                             **TINY})
+    run_sweep(cfg, tmp_path)
+    with ResultStore(tmp_path / "results.sqlite") as store:
+        rows = store.rows()
+    assert len(rows) == 3
+    for row in rows:
+        with np.load(tmp_path / "predictions" / f"{row['cell_key']}.npz",
+                     allow_pickle=False) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+        assert all(arrays[k].dtype == np.float64 and arrays[k].shape == (20, 5)
+                   for k in ("w_hat", "w", "mu"))
+        problem, _ = load_instance(tmp_path / "instances" / str(arrays["instance"]))
+        again = evaluate(problem, *(torch.from_numpy(arrays[k]) for k in ("w_hat", "mu", "w")),
+                         decide_rule=row["decide"])
+        assert again.regret == pytest.approx(row["regret"], rel=1e-12, abs=1e-15)
+        assert again.seed_regret == pytest.approx(row["seed_regret"], rel=1e-12, abs=1e-15)
+
+
 def test_store_roundtrip_replace_and_csv(tmp_path: Path) -> None:
     with ResultStore(tmp_path / "r.sqlite") as store:
         store.write_cell({"cell_key": "a", "solver": "mse", "status": "failed",
                           "error": "boom", "params": {"x": 1}})
-        store.write_cell({"cell_key": "a", "solver": "mse", "status": "ok", "regret_mean": 0.1,
+        store.write_cell({"cell_key": "a", "solver": "mse", "status": "ok", "regret": 0.1,
                           "params": {"x": 1}})
         store.write_cell({"cell_key": "b", "solver": "dcsg", "status": "ok",
                           "params": {"x": 2}})

@@ -8,7 +8,7 @@ import torch
 from comparisons.data import make_cost_map, make_dataset
 from comparisons.models import MODELS, make_model
 from comparisons.scenarios import make_scenario
-from comparisons.training import TrainingDivergedError, predict, train
+from comparisons.training import TrainingDivergedError, predict, train, validation_value
 from solvers import Problem
 
 
@@ -19,18 +19,35 @@ def setup() -> tuple[Problem, object]:
     return problem, make_dataset(cm, 120, n_val=150, n_test=150, seed=3)
 
 
-def test_dol_training_lowers_validation_regret(setup: tuple) -> None:
+def test_dol_training_raises_validation_decision_value(setup: tuple) -> None:
     problem, data = setup
     model = make_model("nn1", 3, 8, seed=0)
     hist = train(model, data, problem, "dol", "dcsg", epochs=12, lr=0.02, seed=0,
                  solver_options={"tau": 0.5})
-    assert len(hist.val_regret) == 13 and len(hist.train_loss) == 12
-    assert hist.best_val_regret < 0.9 * hist.val_regret[0]
+    assert len(hist.val_value) == 13 and len(hist.train_loss) == 12
+    assert hist.best_val_value > hist.val_value[0] and hist.best_epoch > 0
+    assert hist.best_val_value == max(hist.val_value)
     assert hist.forward_ms > 0 and hist.backward_ms > 0 and hist.steps == 12 * 4
     # The model handed back is the best epoch's.
-    from comparisons.metrics import regret
-    assert regret(problem, data.val.w, predict(model, data.val.z)).regret_mean == \
-        pytest.approx(hist.best_val_regret)
+    assert validation_value(problem, data.val.w, predict(model, data.val.z)) == \
+        pytest.approx(hist.best_val_value)
+
+
+def test_an_untrained_model_that_decides_best_is_kept(setup: tuple) -> None:
+    problem, data = setup
+    model = make_model("linear", 3, 8, seed=0)
+    before = predict(model, data.val.z)
+    # A step too small to change any decision: every epoch ties with epoch 0, the
+    # untrained model, which is a candidate and wins ties.
+    hist = train(model, data, problem, "mse", epochs=3, lr=1e-12, seed=0)
+    assert len(set(hist.val_value)) == 1 and hist.best_epoch == 0
+    torch.testing.assert_close(predict(model, data.val.z), before)
+    # Diverging steps: the kept epoch is the best one, whichever it is.
+    model = make_model("linear", 3, 8, seed=0)
+    hist = train(model, data, problem, "mse", epochs=3, lr=50.0, seed=0)
+    assert hist.val_value[hist.best_epoch] == max(hist.val_value)
+    assert validation_value(problem, data.val.w, predict(model, data.val.z)) == \
+        pytest.approx(hist.best_val_value)
 
 
 def test_mse_training_lowers_mse(setup: tuple) -> None:
@@ -49,7 +66,7 @@ def test_training_is_reproducible(setup: tuple) -> None:
         model = make_model("nn2", 3, 8, seed=4)
         hist = train(model, data, problem, "dol", "dcsg", epochs=2, seed=4,
                      solver_options={"seed": 1})
-        runs.append((hist.val_regret, predict(model, data.test.z)))
+        runs.append((hist.val_value, predict(model, data.test.z)))
     assert runs[0][0] == runs[1][0] and torch.equal(runs[0][1], runs[1][1])
 
 
