@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from comparisons.data import make_dataset
 from comparisons.experiments import (
     E2_BOUNDARY,
     SCALES,
@@ -17,7 +18,6 @@ from comparisons.experiments import (
     e3_cell,
     setting,
 )
-from comparisons.data import make_dataset
 from comparisons.training import validation_value
 
 

@@ -153,5 +153,5 @@ def test_bad_input_names_the_argument(problem: Problem) -> None:
         evaluate(problem, np.ones((4, 3)), w)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="decide"):
         evaluate(problem, w, w, decide_rule="lp")
-    with pytest.raises(ValueError, match="decide.*n <= 25"):
+    with pytest.raises(ValueError, match=r"decide.*n <= 25"):
         check_decide("exact", 26)

@@ -73,7 +73,7 @@ def test_references_and_deciding_rules_are_validated() -> None:
     assert len(cfg.cells()) == 12
     with pytest.raises(ConfigError, match="decide"):
         load_config(None, {"decide": "lp"})
-    with pytest.raises(ConfigError, match="decide.*n <= 25"):
+    with pytest.raises(ConfigError, match=r"decide.*n <= 25"):
         load_config(None, {"decide": "exact", "n": 26})
     with pytest.raises(ConfigError, match="solver"):
         load_config(None, {"solver": "oracles"})
