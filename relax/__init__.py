@@ -6,9 +6,10 @@ Every function follows the :class:`~relax.base.SetFunction` contract: ``n``,
 """
 
 from relax.base import NotSupportedError, SetFunction
-from relax.coverage import ProbabilisticCoverage, WeightedCoverage
+from relax.coverage import WeightedCoverage
 from relax.facility import FacilityLocation
 from relax.montecarlo import MonteCarlo
+from relax.probabilistic import ProbabilisticCoverage
 from relax.properties import is_monotone, is_submodular
 from relax.tabular import TabularFunction
 

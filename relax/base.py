@@ -47,6 +47,9 @@ class SetFunction(ABC):
     * ``exact_multilinear``: ``multilinear``/``gains`` are exact (``False``: an estimate).
     * ``has_closed_form_vjp``: ``gains_vjp`` differentiates ``gains`` in closed form
       (otherwise by recomputing ``gains`` under autograd).
+    * ``has_coverage_layout``: ``coverage_layout()`` gives the CSR arrays of a weighted
+      coverage function (:class:`~relax.coverage.CoverageLayout`), for row-by-row
+      compiled kernels.
 
     Data tensors are stored once and copied to the input's device and dtype on first
     use (cached), so one function object serves CPU and GPU callers alike.
@@ -55,6 +58,7 @@ class SetFunction(ABC):
     has_lp_relaxation: ClassVar[bool] = False
     has_concave_relaxation: ClassVar[bool] = False
     has_closed_form_vjp: ClassVar[bool] = False
+    has_coverage_layout: ClassVar[bool] = False
     exact_multilinear: bool = True
 
     def __init__(self, n: int) -> None:

@@ -1,4 +1,5 @@
-"""Weighted and probabilistic coverage, with closed-form multilinear extensions.
+"""Weighted coverage, and the machinery it shares with probabilistic coverage
+(:mod:`relax.probabilistic`): closed-form multilinear extensions over sparse entries.
 
 Weighted coverage: element ``i`` covers the targets ``T_i``; ``f(S) = sum_u a_u [u covered]``.
 With ``P_u(x) = prod_{i covers u} (1 - x_i)`` (the probability that nobody covers u),
@@ -24,8 +25,8 @@ Fast paths, all giving the same values as the formulas above (to rounding):
   incidence ``A``: ``P = exp(A^T log(1 - x))``, the gains ``A diag(a) P``, four products
   per D-CSG step (exact ones counted apart);
 * ``greedy_state`` updates the discrete gains of growing sets where they change
-  (:class:`CoverageGreedyState`), so a greedy step costs the chosen element's
-  neighbourhood instead of ``O(nnz)``.
+  (:class:`~relax._kernels.coverage_state.CoverageGreedyState`), so a greedy step costs
+  the chosen element's neighbourhood instead of ``O(nnz)``.
 
 Reference: Krause and Golovin, "Submodular Function Maximization", 2014 (coverage);
 El-Arini et al., KDD 2009 (probabilistic coverage).
@@ -41,14 +42,15 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from relax._kernels.coverage_state import CoverageGreedyState
+from relax._kernels.layout import CoverageLayout
+from relax._kernels.products import GroupLayout, leave_one_out, leave_one_out_tangent, swap_index
+from relax._kernels.segments import Segments, expand_ranges, gather_rows, segment_reduce
+from relax._kernels.workspace import occurrences, scratch
 from relax.base import GreedyState, SetFunction
 from relax.incidence import read_entries, read_weights
-from relax.products import GroupLayout, leave_one_out, leave_one_out_tangent, swap_index
-from relax.row_products import RowProducts
-from relax.segments import Segments, expand_ranges, gather_rows
-from relax.workspace import occurrences, scratch
 
-__all__ = ["CoverageGreedyState", "ProbabilisticCoverage", "WeightedCoverage"]
+__all__ = ["CoverageLayout", "WeightedCoverage"]
 
 # log(1 - p) is -inf at p = 1; the exponential-cone relaxation uses this floor instead,
 # which changes f at 0/1 points by at most a_u * 1e-12 per target.
@@ -105,6 +107,7 @@ class _TargetProducts(SetFunction):
     """
 
     has_closed_form_vjp = True
+    has_lp_relaxation = True
     # Padded entries per block of rows in block_rows (measured on CPU: see bench B2).
     block_entries = 1 << 20
     # Coefficients are all 1 (weighted coverage): the factors skip a multiplication.
@@ -227,10 +230,10 @@ class _TargetProducts(SetFunction):
         elem = index.reshape(-1)
         row = torch.arange(rows, device=x.device).repeat_interleave(width)
         by_e, by_t = self._compressed(x)
-        pos1, own1 = _expand(by_e.start[elem], by_e.count[elem])
+        pos1, own1 = expand_ranges(by_e.start[elem], by_e.count[elem])
         target = by_e.index[pos1]
         row1 = row[own1]
-        pos2, own2 = _expand(by_t.start[target], by_t.count[target])
+        pos2, own2 = expand_ranges(by_t.start[target], by_t.count[target])
         other = by_t.index[pos2]
         xs = flat_x[row1[own2] * n + other]
         if self._unit_coeffs:
@@ -239,11 +242,11 @@ class _TargetProducts(SetFunction):
             factors = 1 - by_t.coeffs[pos2] * xs
             # Leave the element itself out of its own product (the (1 - x_j) goes outside).
             factors = torch.where(other == elem[own1][own2], torch.ones_like(factors), factors)
-        prods = _segment(factors, "prod", by_t.count[target])
+        prods = segment_reduce(factors, "prod", by_t.count[target])
         contrib = self._cast("a", self._weights, x)[target] * prods
         if not self._unit_coeffs:
             contrib = contrib * by_e.coeffs[pos1]
-        out = _segment(contrib, "sum", by_e.count[elem])
+        out = segment_reduce(contrib, "sum", by_e.count[elem])
         if not self._unit_coeffs:
             out = out * (1 - flat_x[row * n + elem])
         return out.reshape(index.shape)
@@ -328,7 +331,7 @@ class _TargetProducts(SetFunction):
             D_lu = sum_{j != l} y_j c_ju prod_{i not in {j, l}} F_iu,
 
         ``D`` the derivative of the leave-one-out products along ``dF_j = y_j c_ju``
-        (:func:`relax.products.leave_one_out_tangent`). Both trees are division-free, so
+        (:func:`relax._kernels.products.leave_one_out_tangent`). Both trees are division-free, so
         exact zeros (``x_i = 1``, ``p = 1``) need no special case, and no host
         synchronization is made. Targets touched by one element contribute the constant
         ``a_u c_ju`` to ``H`` and nothing to the derivative. The vjp keeps only ``x`` and
@@ -366,6 +369,13 @@ class _TargetProducts(SetFunction):
             return self._untransposed(grad, x.shape)
 
         return gains, vjp
+
+    def lp_relaxation(self, x: Any) -> tuple[Any, list[Any]]:
+        """``sum_u a_u min(1, sum_i c_iu x_i)``: concave, exact at 0/1 points (coverage),
+        the piecewise-linear upper bound of ``F`` (probabilistic coverage)."""
+        import cvxpy as cp
+
+        return self._weights.numpy() @ cp.minimum(1, self.matrix().T @ x), []
 
     def block_rows(self, like: torch.Tensor) -> int | None:
         """On CPU, enough rows for about ``block_entries`` padded entries per block.
@@ -408,152 +418,6 @@ def _gather_into(t: torch.Tensor, index: torch.Tensor, name: str) -> torch.Tenso
     return out
 
 
-def _segment(data: torch.Tensor, reduce: str, lengths: torch.Tensor) -> torch.Tensor:
-    """``segment_reduce`` over consecutive groups, also when there is no data at all."""
-    if data.numel() == 0:
-        fill = 1.0 if reduce == "prod" else 0.0
-        # Keep the graph: an empty reduction of ``data`` plus the identity.
-        return data.sum() * 0 + torch.full(lengths.shape, fill, dtype=data.dtype,
-                                           device=data.device)
-    return torch.segment_reduce(data, reduce, lengths=lengths)
-
-
-def _expand(start: torch.Tensor, count: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    return expand_ranges(start, count)
-
-
-class CoverageGreedyState(GreedyState):
-    """Greedy gains of (probabilistic) coverage, updated where they change.
-
-    At a 0/1 set ``S`` the miss probabilities are ``P_u = prod_{i in S} (1 - c_iu)`` and
-    ``f(j | S) = sum_u a_u c_ju P_u`` for ``j not in S``. Adding ``e`` multiplies ``P_u`` by
-    ``1 - c_eu`` on the targets of ``e`` only, so only the elements sharing a target with
-    ``e`` change: ``f(j | S + e) = f(j | S) - sum_{u in T_e} a_u c_ju (P_u - P_u')``. An
-    addition costs ``O(sum_{u in T_e} deg(u))`` per row instead of ``O(nnz)``.
-
-    A per-element count of targets still missed (``P_u > 0``) sets the gain of an element
-    whose targets are all covered to exactly 0, as a full evaluation gives. Otherwise the
-    updated gains agree with ``gains(mask)`` to rounding (sums of the same terms in
-    another order), within :meth:`tolerance`; with integer weights and unit coefficients
-    (plain coverage) the updates are exact (``exact``). The greedy solvers settle scores
-    within the tolerance of the best one with :meth:`gains_exact_at`, which sums each
-    element's remaining terms afresh, so elements whose remaining contributions are the
-    same tie exactly, as they do in a full evaluation.
-    """
-
-    def __init__(self, f: _TargetProducts, like: torch.Tensor) -> None:
-        self.f = f
-        n = f.n
-        self._shape = like.shape
-        self._rows = rows = math.prod(like.shape[:-1])
-        dtype, device = like.dtype, like.device
-        self._mask = torch.zeros((rows, n), dtype=dtype, device=device)
-        self._miss = torch.ones((rows, f.m), dtype=dtype, device=device)
-        self._by_e, self._by_t = f._compressed(like)
-        self._weights = f._cast("a", f.weights, like)
-        self._gains = f._singleton_gains(like).expand(rows, n).clone()
-        self._alive = self._by_e.count.expand(rows, n).clone()  # targets with P_u > 0
-        self._unit = f._unit_coeffs
-        self.mask = self._mask.view(self._shape)
-        self._steps = 0
-        singles = f._lazy["singles"]
-        self._scale = float(singles.max()) if singles.numel() else 0.0
-        mantissa = torch.finfo(dtype).eps
-        weights = f.weights.numpy()
-        # Plain coverage with integer weights: every update is an exact integer sum.
-        self.exact = bool(self._unit and np.all(weights == np.round(weights))
-                          and float(weights.sum()) * mantissa < 1)
-        self._eps = mantissa
-
-    def tolerance(self) -> float:
-        """Rounding bound of the updated gains: one rounding per update and per term."""
-        if self.exact:
-            return 0.0
-        return 8.0 * (self._steps + 2) * self._eps * self._scale
-
-    def gains_exact_at(self, index: torch.Tensor) -> torch.Tensor:
-        """Each element's remaining terms ``a_u c_ju P_u`` (zeros dropped), summed afresh."""
-        n, m = self.f.n, self.f.m
-        shape = index.shape
-        width = shape[-1]
-        flat = index.reshape(self._rows, width).reshape(-1)
-        rows = torch.arange(self._rows, device=index.device).repeat_interleave(width)
-        by_e = self._by_e
-        pos, own = _expand(by_e.start[flat], by_e.count[flat])
-        target = by_e.index[pos]
-        terms = self._weights[target] * self._miss.view(-1)[rows[own] * m + target]
-        if not self._unit:
-            terms = terms * by_e.coeffs[pos]
-        keep = torch.nonzero(terms).squeeze(1)  # identical remaining terms, identical sums
-        lengths = torch.bincount(own[keep], minlength=flat.numel())
-        out = _segment(terms[keep], "sum", lengths)
-        chosen = self._mask.view(-1)[rows * n + flat] != 0
-        return torch.where(chosen, torch.zeros_like(out), out).reshape(shape)
-
-    @property
-    def gains(self) -> torch.Tensor:
-        """``(..., n)`` marginal gains of the current sets (kept up to date in place)."""
-        # A chosen element, or one with no target left, has gain exactly 0, as a full
-        # evaluation gives (not the rounding residue of the subtractions).
-        return torch.where(self._alive > 0, self._gains, 0).view(self._shape)
-
-    def add(self, index: torch.Tensor, take: torch.Tensor) -> None:
-        """Add ``index[r]`` to the rows ``r`` that take it, updating the gains in place."""
-        n, m = self.f.n, self.f.m
-        by_e, by_t = self._by_e, self._by_t
-        self._steps += 1
-        if self._rows == 1 and index.device.type == "cpu":
-            # One row (the common large-instance case): plain slices, no range expansion.
-            if not bool(take.reshape(-1)[0]):
-                return
-            elem = int(index.reshape(-1)[0])
-            self._mask[0, elem] = 1
-            first, count = int(by_e.start[elem]), int(by_e.count[elem])
-            target = by_e.index[first:first + count]
-            coeffs = by_e.coeffs[first:first + count]
-            row1 = None
-            cell = target
-        else:
-            rows = torch.nonzero(take.reshape(-1)).squeeze(1)
-            if rows.numel() == 0:
-                return
-            elems = index.reshape(-1)[rows]
-            self._mask[rows, elems] = 1  # the rows that take point outside their sets
-            pos1, own1 = _expand(by_e.start[elems], by_e.count[elems])
-            row1 = rows[own1]
-            target = by_e.index[pos1]
-            coeffs = by_e.coeffs[pos1]
-            cell = row1 * m + target
-        miss = self._miss.view(-1)
-        old = miss[cell]
-        live = torch.nonzero(old).squeeze(1)  # targets already missed by nobody drop out
-        target, cell, old = target[live], cell[live], old[live]
-        if row1 is not None:
-            row1 = row1[live]
-        if self._unit:
-            miss[cell] = 0
-            drop = self._weights[target] * old
-            died = None
-        else:
-            new = old * torch.rsub(coeffs[live], 1)
-            miss[cell] = new
-            drop = self._weights[target] * (old - new)
-            died = (new == 0).to(self._alive.dtype)
-        pos2, own2 = _expand(by_t.start[target], by_t.count[target])
-        slot = by_t.index[pos2]
-        if row1 is not None:
-            slot = row1[own2] * n + slot
-        delta = drop[own2] if self._unit else drop[own2] * by_t.coeffs[pos2]
-        self._gains.view(-1).index_add_(0, slot, delta, alpha=-1)
-        dead = torch.ones_like(slot) if died is None else died[own2]
-        self._alive.view(-1).index_add_(0, slot, dead, alpha=-1)
-        # A chosen element has gain 0 from now on: its count drops out of the positives.
-        if row1 is None:
-            self._alive[0, elem] = 0
-        else:
-            self._alive[rows, elems] = 0
-
-
 class WeightedCoverage(_TargetProducts):
     """``f(S) = sum_u a_u [some i in S covers u]``.
 
@@ -565,7 +429,7 @@ class WeightedCoverage(_TargetProducts):
             covered by nobody.
     """
 
-    has_lp_relaxation = True
+    has_coverage_layout = True
     _unit_coeffs = True
     # Above this many (rows x incidences), exact zero factors are counted from the entries
     # of the elements at 1; below, for all targets at once by two more sparse products.
@@ -667,13 +531,11 @@ class WeightedCoverage(_TargetProducts):
 
         return gains, vjp
 
-    def coverage_layout(self) -> Any:
-        """The CSR arrays of the fused D-CSG kernels (:class:`solvers.dcsg_fused.CoverageLayout`):
+    def coverage_layout(self) -> CoverageLayout:
+        """The CSR arrays of the fused D-CSG kernels (:class:`CoverageLayout`):
         both groupings of the incidence over the covered targets, their weights and the
         singleton gains. Built once (O(nnz)) and cached."""
         if "coverage_layout" not in self._lazy:
-            from solvers.dcsg_fused import CoverageLayout
-
             segments = self._segments
             covered = segments.covered.numpy()
             by_t, by_e = segments.by_target(), segments.by_element()
@@ -720,122 +582,12 @@ class WeightedCoverage(_TargetProducts):
             self._cast_cache[key] = table
         start, count, position = table
         element, column = pairs[:, 0], pairs[:, 1]
-        entries, owner = _expand(torch.index_select(start, 0, element),
+        entries, owner = expand_ranges(torch.index_select(start, 0, element),
                                  torch.index_select(count, 0, element))
         cells = torch.index_select(position, 0, entries)
         if rows == 1:  # one batch column: the cell is the target's position
             return cells, owner
         return cells.mul_(rows).add_(torch.index_select(column, 0, owner)), owner
 
-    def lp_relaxation(self, x: Any) -> tuple[Any, list[Any]]:
-        """``sum_u a_u min(1, sum_i A_iu x_i)``: concave, exact at 0/1 points."""
-        import cvxpy as cp
-
-        return self._weights.numpy() @ cp.minimum(1, self.matrix().T @ x), []
-
     def __repr__(self) -> str:
         return f"WeightedCoverage(n={self.n}, m={self.m}, nnz={self.nnz})"
-
-
-class ProbabilisticCoverage(_TargetProducts):
-    """``f(S) = sum_u a_u (1 - prod_{i in S} (1 - p_iu))``: expected weight detected.
-
-    Args:
-        probs: ``(n, m)`` detection probabilities in [0, 1] (dense or ``scipy.sparse``).
-        weights: ``(m,)`` non-negative target weights (default all ones).
-
-    ``p = 1`` is exact everywhere in ``value``, ``multilinear`` and ``gains``. In
-    ``concave_relaxation`` the miss log-probability ``log(1 - p)`` is floored at
-    ``log(1e-12)`` (``-inf`` has no conic form), so there ``f`` at 0/1 points is off by at
-    most ``1e-12 * a_u`` per target.
-    """
-
-    has_lp_relaxation = True
-    has_concave_relaxation = True
-    # gains_vjp evaluates rows one by one through sparse products with the call's factors
-    # as values (relax.row_products) for a single row, or while rows * this <= nnz; the
-    # leave-one-out trees otherwise. Measured (gains + vjp, float32, one thread): one row
-    # 1.7-3.2x faster than the trees from 300 to 10^6 incidences; looping over rows 1.1x
-    # at 9,000 incidences and 8 rows, 1.2-1.4x at 6 * 10^4 to 10^5 and 32 to 64 rows,
-    # 3.5x at 10^6 and 16 rows, but 0.6x at 2,000 incidences and 2 rows.
-    row_product_entries = 1 << 11
-
-    def __init__(self, probs: object, weights: object = None) -> None:
-        e, t, v, n, m = read_entries(probs, "probs", index_lists=False)
-        if v.size and (v.min() < 0 or v.max() > 1):
-            raise ValueError(f"probs: probabilities must lie in [0, 1], got min {v.min():.6g} "
-                             f"and max {v.max():.6g}")
-        super().__init__(e, t, v, n, m, read_weights(weights, m))
-
-    def _gains(self, x: torch.Tensor) -> torch.Tensor:
-        xt = self._transposed(x)
-        out = xt.new_zeros(xt.shape)
-        for key, bucket in self._buckets(xt):
-            others = _leave_one_out(self._bucket_factors(xt, key, bucket))  # prod_{i != j}
-            part = others * self._bucket_scale(xt, key, bucket).unsqueeze(-1)
-            table = self._cast("e" + key, bucket.elements, x, floating=False)
-            out = out.index_add(0, table.reshape(-1), part.reshape(table.numel(), xt.shape[1]))
-        return self._untransposed(torch.rsub(xt[:-1], 1) * out[:-1], x.shape)
-
-    def _gains_vjp(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
-        """Rows one by one through sparse products (:mod:`relax.row_products`) when that
-        pays (``row_product_entries``) and no factor is 0; otherwise the division-free
-        trees (:meth:`_TargetProducts._gains_vjp`)."""
-        rows, n, shape = math.prod(x.shape[:-1]), self._n, x.shape
-        if ((rows == 1 or 0 < rows * self.row_product_entries <= self.nnz)
-                and x.dtype in (torch.float32, torch.float64)
-                and x.device.type in ("cpu", "cuda")):
-            products = self._row_products(x)
-            flat = x.reshape(rows, n)
-            if not products.has_zero_factor(flat):
-                parts = [products.gains_vjp(row) for row in flat]
-
-                def vjp(v: torch.Tensor) -> torch.Tensor:
-                    cotangents = v.reshape(rows, n)
-                    return torch.stack([row_vjp(cotangents[r]) for r, (_, row_vjp)
-                                        in enumerate(parts)]).reshape(shape)
-
-                return torch.stack([gains for gains, _ in parts]).reshape(shape), vjp
-        return super()._gains_vjp(x)
-
-    def _row_products(self, like: torch.Tensor) -> RowProducts:
-        key = ("row products", like.device, like.dtype)
-        products = self._cast_cache.get(key)
-        if products is None:
-            e, t, p = self._entries
-            products = RowProducts(e, t, p, self._weights.numpy(), self._n, self.m,
-                                   like.device, like.dtype)
-            self._cast_cache[key] = products
-        return products
-
-    def _bucket_scale(self, xt: torch.Tensor, key: str, bucket: Any) -> torch.Tensor:
-        """``a_u p_ju`` per entry of one bucket: ``(m_b, L)`` (cached)."""
-        cache_key = ("scale" + key, xt.device, xt.dtype)
-        scale = self._cast_cache.get(cache_key)
-        if scale is None:
-            weights = self._weights[bucket.targets].unsqueeze(-1)
-            scale = (bucket.coeffs * weights).to(device=xt.device, dtype=xt.dtype)
-            self._cast_cache[cache_key] = scale
-        return scale
-
-    def lp_relaxation(self, x: Any) -> tuple[Any, list[Any]]:
-        """``sum_u a_u min(1, sum_i p_iu x_i)``: the piecewise-linear upper bound of F."""
-        import cvxpy as cp
-
-        return self._weights.numpy() @ cp.minimum(1, self.matrix().T @ x), []
-
-    def concave_relaxation(self, x: Any) -> tuple[Any, list[Any]]:
-        """``sum_u a_u (1 - exp(sum_i x_i log(1 - p_iu)))``: exponential-cone, exact at 0/1."""
-        import cvxpy as cp
-
-        e, t, p = self._entries
-        with np.errstate(divide="ignore"):  # log1p(-1) = -inf, floored just below
-            log_miss = np.maximum(np.log1p(-np.minimum(p, 1.0)), _LOG_MISS_FLOOR)
-        L = sp.csr_array((log_miss, (e, t)), shape=(self.n, self.m))
-        covered = np.flatnonzero(np.bincount(t, minlength=self.m) > 0)
-        a = self._weights.numpy()[covered]
-        # Targets nobody can detect contribute 0 and are left out of the cone program.
-        return a @ (1 - cp.exp(L[:, covered].T @ x)), []
-
-    def __repr__(self) -> str:
-        return f"ProbabilisticCoverage(n={self.n}, m={self.m}, nnz={self.nnz})"

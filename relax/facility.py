@@ -25,9 +25,9 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from relax._kernels.segments import Segments, exclusive_cumprod, exclusive_cumsum
 from relax.base import SetFunction
 from relax.incidence import read_entries
-from relax.segments import Segments, exclusive_cumprod, exclusive_cumsum
 
 __all__ = ["FacilityLocation"]
 

@@ -26,37 +26,12 @@ status; so does a failed or non-finite backward pass. Answers within ``feas_tol`
 projected onto the feasible set (clamp, then scale down if ``sum > k``) with an identity
 gradient, so the output is feasible to rounding.
 
-Solver choice (the ``solver`` option), measured on this repository's 2-core CPU machine:
-n=15, m=60, k=5, lam=1, gamma=1, one batch of 64 rows, CPU ms per row (single thread),
-median of 3; "max error" is the largest error, over both programs, against cvxpy's
-own solve of the same program at SCS eps 1e-10:
-
-===========================  =======================  =======================  =========
-solver                       lp, WeightedCoverage     concave, ProbCoverage    max error
-                             fwd / bwd / no-grad fwd  fwd / bwd / no-grad fwd
-===========================  =======================  =======================  =========
-CLARABEL tol 1e-8 (default)  2.2 / 1.2 / 1.0          13.8 / 6.1 / 2.5         5e-5
-SCS eps 1e-8                 3.3 / 1.2 / 2.1          19.1 / 9.7 / 6.1         5e-8
-SCS eps 1e-6                 3.4 / 1.2 / 1.9          19.1 / 8.5 / 6.0         7e-6
-SCS eps 1e-4                 3.0 / 1.3 / 1.7          16.1 / 7.8 / 3.6         1e-3
-stock diffcp path [*]        3.3 / 1.3 / 1.6          20.4 / 6.9 / 3.8         1e-3
-===========================  =======================  =======================  =========
-
-[*] cvxpylayers' own diffcp path (SCS at eps 1e-4); it runs 2 threads, whose CPU time
-is summed here.
-
-(lp on ProbabilisticCoverage: 2.5 / 1.5 / 1.0 with CLARABEL, 4.3 / 1.5 / 2.9 with SCS 1e-8.)
-CLARABEL is the default: the fastest, and no failed row in a sweep of ~3,300 rows (random
-coverage, probabilistic coverage and facility instances, n = 5..60, every k, lam in [0.3,
-3], some negative costs, gamma 0.1 and 1), nor did SCS at 1e-6 or 1e-8. Its answers sit
-~1e-5..1e-4 from the exact optimum on degenerate (piecewise-linear) programs: an interior
-point stops near the optimal face, while SCS ends on an exactly complementary point.
-CLARABEL cannot be tightened much (at 1e-10 it returns AlmostSolved on many rows, rejected
-as inaccurate), so for high accuracy use ``solver="SCS"`` (default eps 1e-8). SCS at its own
-default 1e-4 (also what cvxpylayers' stock diffcp path runs, ECOS being absent) is off by
-~1e-3 in ``x``, up to 16% in the gradient, and its stock path returns bound violations of
-~5e-4. Gradients of CLARABEL and SCS 1e-8 agree to ~1e-5 (lp) and ~3e-4 (concave). Most of
-the concave forward time is diffcp's derivative set-up, skipped without gradient tracking.
+Solver choice (the ``solver`` option): CLARABEL (default) is the fastest of the cone
+solvers cvxpylayers can call here and stops within about ``1e-5``-``1e-4`` of the
+optimum on degenerate (piecewise-linear) programs; it cannot be tightened much (at
+``1e-10`` it returns AlmostSolved, rejected as inaccurate). For high accuracy use
+``solver="SCS"`` (default ``eps`` 1e-8). SCS at its own default 1e-4, which cvxpylayers'
+stock path runs, is off by about ``1e-3`` in ``x`` and returns bound violations.
 
 Reference: Wilder, Dilkina, Tambe, "Melding the data-decisions pipeline: decision-focused
 learning for combinatorial optimization", AAAI 2019; Agrawal, Amos, Barratt, Boyd, Diamond,
@@ -120,8 +95,8 @@ class ConvexOptions:
         mode: diffcp's derivative mode, ``"lsqr"`` (sparse, default and fastest here),
             ``"lsmr"`` or ``"dense"``.
         n_jobs: threads solving (and differentiating) rows in parallel. ``1`` (serial) by
-            default: 2 threads on this 2-core machine gained 0-40% in wall time, noisily,
-            and a training loop usually has other uses for the cores.
+            default: extra threads gained little and noisily on 2 cores, and a training
+            loop usually has other uses for the cores.
     """
 
     gamma: float = 1.0

@@ -16,7 +16,8 @@ each step is CSG's argmax and ``s_k`` is CSG's 0/1 selection. With ``f.gains`` i
 form a step costs one gains evaluation, O(nnz), instead of the seed's 2^n enumeration.
 
 The forward runs without an autograd graph and the backward goes through the ``k``
-steps by hand (``_UnrolledDCSG``), with ``f.gains_vjp`` for the gains' derivative
+steps by hand (one autograd Function over two engines: the batched torch path and, for
+weighted coverage on CPU, compiled kernels), with ``f.gains_vjp`` for the gains' derivative
 (closed form for coverage): recording every step's few dozen small ops costs more than
 the steps themselves on small problems. :func:`unroll` is the recorded reference, used
 for Monte Carlo gains (fresh samples per call) and for double backward. Rows are
@@ -93,24 +94,27 @@ class DifferentiableCSG(Solver):
     def _use_noise(self) -> bool:
         return self.training if self.options.noise is None else self.options.noise
 
+    def plan(self, w: torch.Tensor) -> str:
+        """The engine a call on ``w`` runs: ``"fused"`` (the compiled kernels, see the
+        ``fused`` option), ``"torch"`` (the batched torch path) or ``"recorded"``
+        (:func:`unroll` under autograd, for sampled gains, which differ from call to call
+        so that a hand-written backward would have to re-draw them)."""
+        if not self.problem.f.exact_multilinear:
+            return "recorded"
+        return "fused" if self._fused(w) else "torch"
+
     def _solve(self, w: torch.Tensor) -> torch.Tensor:
-        f = self.problem.f
+        plan = self.plan(w)
         noise = self._noise(w) if self._use_noise() else None
-        if not f.exact_multilinear:
-            # Sampled gains differ from call to call: a hand-written backward would have
-            # to re-draw them, so the graph is recorded instead.
+        if plan == "recorded":
             return unroll(self.problem, w, self.options.tau, self.options.hard, noise)
-        if self._fused(w):
-            if not (w.requires_grad and torch.is_grad_enabled()):
-                with torch.no_grad():
-                    return _fused_rows(self.problem, w, self.options.tau, self.options.hard,
-                                       noise)[0]
-            return _FusedDCSG.apply(w, self.problem, self.options.tau, self.options.hard,
-                                    noise)
+        engine = FUSED if plan == "fused" else TORCH
         if not (w.requires_grad and torch.is_grad_enabled()):
-            with torch.no_grad(), flush_denormals():
-                return _forward(self.problem, w, self.options.tau, self.options.hard, noise)[0]
-        return _UnrolledDCSG.apply(w, self.problem, self.options.tau, self.options.hard, noise)
+            with torch.no_grad():
+                return engine.forward(self.problem, w, self.options.tau, self.options.hard,
+                                      noise)[0]
+        return _DCSGFunction.apply(w, engine, self.problem, self.options.tau,
+                                   self.options.hard, noise)
 
     def _fused(self, w: torch.Tensor) -> bool:
         """Whether this call runs the compiled kernels (see the ``fused`` option)."""
@@ -242,18 +246,17 @@ def _backward_block(problem: Problem, w: torch.Tensor, grad: torch.Tensor,
 
 
 def _replayed_backward(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
-                       noise: list[torch.Tensor] | None, grad: torch.Tensor
-                       ) -> tuple[torch.Tensor | None, ...]:
+                       noise: list[torch.Tensor] | None, grad: torch.Tensor) -> torch.Tensor:
     """A backward with ``create_graph=True``: the recorded path :func:`unroll` with the
     same noise, differentiated by autograd, so higher derivatives stay exact."""
     with torch.enable_grad():
         x = unroll(problem, w, tau, hard, noise)
         (gw,) = torch.autograd.grad(x, w, grad, create_graph=True)
-    return gw, None, None, None, None
+    return gw
 
 
-class _UnrolledDCSG(torch.autograd.Function):
-    """D-CSG with a hand-written backward through its ``k`` steps.
+class _TorchEngine:
+    """The batched torch path: blocks of rows, the backward through the ``k`` steps by hand.
 
     Recording every step costs a graph of a few dozen small ops per step; the backward of
     ``s' = s + q (1 - s)``, ``q = softmax(([d, 0] + G) / tau)``, ``d = gains(s) - 2 lam w (1 - s)``
@@ -264,38 +267,78 @@ class _UnrolledDCSG(torch.autograd.Function):
 
     with ``vjp_gains`` from ``f.gains_vjp`` (closed form for coverage). ``hard=True``
     uses the one-hot ``q`` in ``g' (1 - q)`` and the softmax ``p`` in ``dz`` (straight-
-    through). A double backward (``create_graph=True``) replays the recorded path
-    :func:`unroll` with the same noise, so higher derivatives stay exact.
+    through).
     """
 
-    # forward takes ctx (no setup_context): torch binds a setup_context forward's
-    # arguments through inspect.signature on every call, 18 us measured (B1 is ~800 us).
     @staticmethod
-    def forward(ctx: Any, w: torch.Tensor, problem: Problem, tau: float, hard: bool,
-                noise: list[torch.Tensor] | None) -> torch.Tensor:
+    def forward(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
+                noise: list[torch.Tensor] | None) -> tuple[torch.Tensor, Any]:
         with flush_denormals():
-            s, ctx.tape = _forward(problem, w, tau, hard, noise)
-        ctx.problem, ctx.tau, ctx.hard, ctx.noise = problem, tau, hard, noise
+            return _forward(problem, w, tau, hard, noise)
+
+    @staticmethod
+    def backward(problem: Problem, w: torch.Tensor, grad: torch.Tensor, tapes: Any,
+                 tau: float, hard: bool) -> torch.Tensor:
+        with flush_denormals():
+            if tapes[0][0] is None:
+                return _backward_block(problem, w, grad, tapes[0][1], tau)
+            n = w.shape[-1]
+            flat_w, flat_grad = w.reshape(-1, n), grad.reshape(-1, n)
+            return torch.cat([_backward_block(problem, flat_w[part], flat_grad[part], tape,
+                                              tau) for part, tape in tapes]).reshape(w.shape)
+
+
+class _FusedEngine:
+    """The compiled kernels of :mod:`solvers.dcsg_fused`, row by row (weighted coverage on
+    CPU): each step touches only what it changes."""
+
+    @staticmethod
+    def forward(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
+                noise: list[torch.Tensor] | None) -> tuple[torch.Tensor, Any]:
+        return _fused_rows(problem, w, tau, hard, noise)
+
+    @staticmethod
+    def backward(problem: Problem, w: torch.Tensor, grad: torch.Tensor, tapes: Any,
+                 tau: float, hard: bool) -> torch.Tensor:
+        if not tapes:
+            return torch.zeros_like(w)
+        layout = problem.f.coverage_layout()
+        n = w.shape[-1]
+        flat_w, flat_grad = w.reshape(-1, n), grad.reshape(-1, n)
+        gw = torch.stack([dcsg_fused.fused_backward(layout, flat_w[r], problem.lam, tau, hard,
+                                                    tape, flat_grad[r])
+                          for r, tape in enumerate(tapes)])
+        return gw.reshape(w.shape)
+
+
+TORCH, FUSED = _TorchEngine(), _FusedEngine()
+
+
+class _DCSGFunction(torch.autograd.Function):
+    """D-CSG over one of its engines: the engine's forward records a tape, its backward
+    reads it. A double backward (``create_graph=True``) replays the recorded path
+    :func:`unroll` with the same noise, whatever the engine, so higher derivatives stay
+    exact; the engines are tested against :func:`unroll` and against each other."""
+
+    # forward takes ctx (no setup_context): torch binds a setup_context forward's
+    # arguments through inspect.signature on every call, a measurable share of B1.
+    @staticmethod
+    def forward(ctx: Any, w: torch.Tensor, engine: Any, problem: Problem, tau: float,
+                hard: bool, noise: list[torch.Tensor] | None) -> torch.Tensor:
+        s, ctx.tape = engine.forward(problem, w, tau, hard, noise)
+        ctx.engine, ctx.problem, ctx.tau, ctx.hard, ctx.noise = engine, problem, tau, hard, noise
         ctx.save_for_backward(w)
         return s
 
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         (w,) = ctx.saved_tensors
-        problem, tau, hard, noise = ctx.problem, ctx.tau, ctx.hard, ctx.noise
         if torch.is_grad_enabled():  # create_graph=True: replay the recorded path
-            return _replayed_backward(problem, w, tau, hard, noise, grad)
-        with torch.no_grad(), flush_denormals():
-            tapes = ctx.tape
-            if tapes[0][0] is None:
-                gw = _backward_block(problem, w, grad, tapes[0][1], tau)
-            else:
-                n = w.shape[-1]
-                flat_w, flat_grad = w.reshape(-1, n), grad.reshape(-1, n)
-                gw = torch.cat([_backward_block(problem, flat_w[part], flat_grad[part], tape,
-                                                tau) for part, tape in tapes]
-                               ).reshape(w.shape)
-        return gw, None, None, None, None
+            gw = _replayed_backward(ctx.problem, w, ctx.tau, ctx.hard, ctx.noise, grad)
+        else:
+            with torch.no_grad():
+                gw = ctx.engine.backward(ctx.problem, w, grad, ctx.tape, ctx.tau, ctx.hard)
+        return gw, None, None, None, None, None
 
 
 def fused_max_rows(f: Any) -> int:
@@ -323,7 +366,7 @@ def fused_obstacle(problem: Problem, w: torch.Tensor) -> str | None:
     """Why the compiled kernels cannot run D-CSG on ``w`` (``None``: they can)."""
     if not dcsg_fused.available():
         return "numba is not installed"
-    if not hasattr(problem.f, "coverage_layout"):
+    if not problem.f.has_coverage_layout:
         return f"{type(problem.f).__name__} has no coverage layout (weighted coverage has)"
     if w.device.type != "cpu":
         return f"w is on {w.device} (the kernels run on CPU)"
@@ -348,33 +391,3 @@ def _fused_rows(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
         rows.append(s)
         tapes.append(tape)
     return torch.stack(rows).reshape(w.shape), tapes
-
-
-class _FusedDCSG(torch.autograd.Function):
-    """D-CSG by the compiled kernels, forward and backward (:mod:`solvers.dcsg_fused`);
-    a double backward replays the recorded path :func:`unroll`, as
-    :class:`_UnrolledDCSG` does."""
-
-    @staticmethod
-    def forward(ctx: Any, w: torch.Tensor, problem: Problem, tau: float, hard: bool,
-                noise: list[torch.Tensor] | None) -> torch.Tensor:
-        s, ctx.tapes = _fused_rows(problem, w, tau, hard, noise)
-        ctx.problem, ctx.tau, ctx.hard, ctx.noise = problem, tau, hard, noise
-        ctx.save_for_backward(w)
-        return s
-
-    @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
-        (w,) = ctx.saved_tensors
-        problem, tau, hard = ctx.problem, ctx.tau, ctx.hard
-        if torch.is_grad_enabled():  # create_graph=True: replay the recorded path
-            return _replayed_backward(problem, w, tau, hard, ctx.noise, grad)
-        layout = problem.f.coverage_layout()
-        n = w.shape[-1]
-        flat_w, flat_grad = w.reshape(-1, n), grad.reshape(-1, n)
-        if not ctx.tapes:
-            return torch.zeros_like(w), None, None, None, None
-        gw = torch.stack([dcsg_fused.fused_backward(layout, flat_w[r], problem.lam, tau, hard,
-                                                    tape, flat_grad[r])
-                          for r, tape in enumerate(ctx.tapes)])
-        return gw.reshape(w.shape), None, None, None, None

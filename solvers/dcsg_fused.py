@@ -38,12 +38,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from relax.coverage import CoverageLayout
+
 try:
     import numba
 except ImportError:  # pragma: no cover - numba is a dependency; the torch path remains
     numba = None
 
-__all__ = ["CoverageLayout", "FusedTape", "available", "fused_backward", "fused_forward"]
+__all__ = ["FusedTape", "available", "fused_backward", "fused_forward"]
 
 DTYPES = (torch.float32, torch.float64)
 
@@ -51,23 +53,6 @@ DTYPES = (torch.float32, torch.float64)
 def available() -> bool:
     """Whether the compiled kernels can run (numba importable)."""
     return numba is not None
-
-
-@dataclass(frozen=True)
-class CoverageLayout:
-    """Weighted coverage as CSR arrays over its ``m'`` covered targets.
-
-    ``e_tgt[e_ptr[j]:e_ptr[j + 1]]`` are the targets of element ``j``,
-    ``t_el[t_ptr[u]:t_ptr[u + 1]]`` the elements of target ``u``, ``weights`` the ``a_u``,
-    ``singleton`` the gains at ``s = 0``.
-    """
-
-    e_ptr: np.ndarray  # (n + 1,) int64
-    e_tgt: np.ndarray  # (nnz,) int64
-    t_ptr: np.ndarray  # (m' + 1,) int64
-    t_el: np.ndarray  # (nnz,) int64
-    weights: np.ndarray  # (m',) float64
-    singleton: np.ndarray  # (n,) float64
 
 
 @dataclass

@@ -1,56 +1,17 @@
 """Perturbed CSG: the Cost-Scaled Greedy smoothed by random cost perturbations.
 
-CSG maps costs to a 0/1 selection ``y(w)``, piecewise constant in ``w``. Averaging it over
-random perturbations of the costs gives a smooth map with a Monte Carlo Jacobian:
+    y_sigma(w) = E_Z[ y(w - sigma Z) ],    J(w) = -E[ (y(w - sigma Z) - b) grad nu(Z)^T ] / sigma,
 
-    y_sigma(w) = E_Z[ y(w - sigma Z) ],      Z ~ mu(z) ∝ exp(-nu(z))  (i.i.d. coordinates).
-
-**Why ``w - sigma Z``.** CSG maximizes; its step score is ``f(e|S) - 2 lam w_e``, so the
-cost enters negatively, and lowering a cost by ``sigma Z_e`` raises element ``e``'s score
-by ``2 lam sigma Z_e``. This is Berthet et al.'s convention ``argmax <y, theta + eps Z>``
-with the utility ``theta = -lam w`` perturbed upwards; for Gaussian noise the sign is
-immaterial (``Z`` and ``-Z`` have one law), for Gumbel noise it makes the ``k = 1``
-modular case the Gumbel-max trick (see below).
-
-**The Jacobian.** Substituting ``u = w - sigma z``,
-``y_sigma(w) = int y(u) mu((w - u) / sigma) sigma^-n du``; differentiating under the
-integral (``y`` is bounded, ``mu`` smooth) and using ``grad mu = -mu grad nu``,
-
-    J(w) = d y_sigma / d w = -E[ y(w - sigma Z) grad nu(Z)^T ] / sigma,
-
-an unbiased estimator from the very samples of the forward pass. For Gaussian noise
-``grad nu(z) = z``, so ``J = -E[y(w - sigma Z) Z^T] / sigma = E[y(w + sigma Z) Z^T] / sigma``;
-for standard Gumbel noise ``nu(z) = z + exp(-z)``, so ``grad nu(z) = 1 - exp(-z)``. The
-diagonal comes out negative, as it must: a lower cost (large ``Z_j``) makes ``j`` likelier.
-
-**Control variate.** ``E[grad nu(Z)] = 0`` for both laws (``exp(-G) ~ Exp(1)`` for Gumbel
-``G``), so any ``b`` independent of ``Z`` may be subtracted: ``J = -E[(y - b) grad nu^T] /
-sigma``. ``baseline="mean"`` uses the mean output of the *other* sample groups
-(leave-one-out, so it stays unbiased); ``"unperturbed"`` uses ``y(w)``, one more CSG row
-per batch row in the same batched call.
-
-**Antithetic pairs.** Each draw ``U`` is paired with ``1 - U`` through the noise's
-quantile function: ``(Z, -Z)`` for Gaussian noise, ``(G(U), G(1 - U))`` with
-``G(u) = -log(-log u)`` for Gumbel noise (``-G`` is *not* Gumbel-distributed, so plain
-negation would bias the estimator). The leave-one-out baseline then leaves out the pair.
-For Gaussian noise a pair contributes ``-(y(w - sigma Z) - y(w + sigma Z)) Z^T / (2 sigma)``:
-the even part of ``y`` in ``Z`` (a constant baseline included) cancels, the odd part does
-not shrink, so pairs help only where ``y`` is far from odd around ``w``; on small coverage
-instances they were no better than independent draws with the mean baseline.
-
-**Gumbel, k = 1, modular f.** With scores ``s_e = a_e - 2 lam w_e`` and ``beta = 2 lam
-sigma``, CSG picks ``argmax_e s_e + beta G_e`` if that maximum is positive. The stop option
-has no cost to perturb, so its score stays exactly 0, and by the Gumbel-max trick (argmax
-and max are independent, the max is Gumbel with location ``beta log sum_j exp(s_j / beta)``)
-
-    E[y_e] = softmax(s / beta)_e * (1 - exp(-sum_j exp(s_j / beta))),
-
-not ``softmax([s, 0] / beta)_e``: that would need a Gumbel-perturbed stop score too.
-Note also that Gumbel noise has mean ``gamma ~ 0.577``, so on average it lowers costs by
-``gamma sigma``; Gaussian noise is centred.
-
-``sigma`` is in cost units (the scores move by ``2 lam sigma``). With ``lam = 0`` CSG ignores
-the costs: the output is ``y(w)`` and, with a baseline, the Jacobian estimate is exactly 0.
+with ``y`` CSG's 0/1 selection, ``Z`` i.i.d. noise of density ``exp(-nu)`` (Gaussian:
+``grad nu(z) = z``; standard Gumbel: ``1 - exp(-z)``) and ``b`` a control variate
+independent of ``Z`` (``E[grad nu(Z)] = 0``, so ``J`` stays unbiased): the leave-one-out
+mean of the other sample groups (``baseline="mean"``) or ``y(w)`` (``"unperturbed"``).
+Costs are lowered by ``sigma Z`` because CSG's score ``f(e|S) - 2 lam w_e`` takes them
+negatively (Berthet et al.'s ``argmax <y, theta + eps Z>`` with ``theta = -lam w``).
+Antithetic pairs use the noise's quantile function, ``(G(U), G(1 - U))``, since a negated
+Gumbel draw is not Gumbel. With Gumbel noise, ``k = 1`` and a modular ``f``,
+``E[y_e] = softmax(s / beta)_e (1 - exp(-sum_j exp(s_j / beta)))`` with ``beta = 2 lam
+sigma``: the stop option's score is not perturbed (the tests check this identity).
 
 Reference: Berthet, Blondel, Teboul, Cuturi, Vert, Bach, "Learning with differentiable
 perturbed optimizers", NeurIPS 2020.

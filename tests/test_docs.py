@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from comparisons.cli import cli
+from comparisons.tooling.cli import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"

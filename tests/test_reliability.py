@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 import torch
 
-from comparisons.config import ConfigError, load_config
-from comparisons.data import make_cost_map, make_dataset
-from comparisons.instances import InstanceError, load_instance
-from comparisons.metrics import regret
-from comparisons.models import make_model
-from comparisons.scenarios import make_scenario
-from comparisons.training import train
+from comparisons.learning.data import make_cost_map, make_dataset
+from comparisons.learning.metrics import evaluate
+from comparisons.learning.models import make_model
+from comparisons.learning.scenarios import make_scenario
+from comparisons.learning.training import train
+from comparisons.tooling.config import ConfigError, load_config
+from comparisons.tooling.instances import InstanceError, load_instance
 from relax import (
     FacilityLocation,
     MonteCarlo,
@@ -135,8 +135,10 @@ CASES: list[tuple[str, Callable[[Path], Any], type, str]] = [
     ("training loss", lambda t: train(make_model("linear", 2, 4),
                                       make_dataset(_tiny_setting()[1], 4, 4, 4),
                                       _tiny_setting()[0], "hinge"), ValueError, "loss"),
-    ("regret shapes", lambda t: regret(PROB, torch.ones(3, 2), torch.ones(2, 2)), ValueError,
-     "w_pred"),
+    ("regret shapes", lambda t: evaluate(PROB, torch.ones(3, 2), torch.ones(2, 2)), ValueError,
+     "mu"),
+    ("unknown deciding rule", lambda t: evaluate(PROB, torch.ones(2, 2), torch.ones(2, 2),
+                                                 decide_rule="lp"), ValueError, "decide"),
     ("config unknown key", lambda t: load_config(_write(t, "c.toml", "colour = 1\n")),
      ConfigError, "colour"),
     ("config wrong type", lambda t: load_config(_write(t, "c.toml", "n_train = 'many'\n")),
@@ -182,8 +184,9 @@ def test_bad_input_is_a_clear_error_from_our_code(case: tuple, tmp_path: Path) -
     assert issubclass(info.type, ValueError | TypeError)
     assert argument in str(info.value), str(info.value)
     # Raised by diffsub itself, not from deep inside a dependency.
-    origin = Path(str(info.traceback[-1].path))
-    assert origin.parent.name in {"relax", "solvers", "comparisons"}, origin
+    origin = Path(str(info.traceback[-1].path)).resolve()
+    package = origin.relative_to(Path(__file__).resolve().parents[1]).parts[0]
+    assert package in {"relax", "solvers", "comparisons"}, origin
 
 
 def test_pickle_payload_in_npz_is_refused_not_executed(tmp_path: Path) -> None:
@@ -222,7 +225,7 @@ def test_numerics_at_the_edges_stay_finite() -> None:
 
 
 def test_same_seed_gives_bitwise_identical_cells() -> None:
-    from comparisons.experiments import e3_cell
+    from comparisons.learning.experiments import e3_cell
 
     kwargs = {"n_train": 20, "n_val": 20, "n_test": 30, "epochs": 2, "n": 5, "k": 2, "d": 3,
               "solver": "dcsg", "seed": 3}

@@ -4,7 +4,7 @@
   the click group at build time (the CLI reference page).
 * ``solver-registry``: the solver registry (``solvers.available``), kind and typed options;
   the role ``solver-default`` renders one option's default (``dcsg.tau``) in prose.
-* ``config-keys``: the sweep configuration keys (``comparisons.config``) with types and
+* ``config-keys``: the sweep configuration keys (``comparisons.tooling.config``) with types and
   defaults, and the ``diffsub compare`` flag each one equals.
 * ``preset-files``: the TOML text of every shipped preset.
 * ``package-api``: ``automodule`` for every public submodule of a package, one section
@@ -34,7 +34,8 @@ from sphinx.util.docutils import SphinxDirective
 
 # The order the results section lists the pages that ``diffsub report`` (and the bench)
 # write; any other page found in results/ follows, alphabetically.
-RESULTS_ORDER = ["e3_regret", "runtime", "e1_algorithms", "e2_qualitative", "performance"]
+RESULTS_ORDER = ["e3_regret", "noise_study", "runtime", "e1_algorithms", "e2_qualitative",
+                 "performance"]
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -151,12 +152,12 @@ def describe_cli(group: Any, prog: str = "diffsub") -> list[dict[str, Any]]:
 
 
 class ClickReference(SphinxDirective):
-    """``click-reference``: a section per command of ``comparisons.cli.cli``."""
+    """``click-reference``: a section per command of ``comparisons.tooling.cli.cli``."""
 
     has_content = False
 
     def run(self) -> list[nodes.Node]:
-        from comparisons.cli import cli
+        from comparisons.tooling.cli import cli
 
         out: list[nodes.Node] = []
         for command in describe_cli(cli):
@@ -216,7 +217,7 @@ class ConfigKeys(SphinxDirective):
     has_content = False
 
     def run(self) -> list[nodes.Node]:
-        from comparisons.config import CELL_KEYS, RUN_KEYS
+        from comparisons.tooling.config import CELL_KEYS, RUN_KEYS
 
         def rows(keys: dict[str, tuple[type, Any]], axis: str) -> list[list[Any]]:
             return [[code(k), code(flag), tp.__name__, code(repr(default)), axis]
@@ -234,13 +235,13 @@ class PresetFiles(SphinxDirective):
     has_content = False
 
     def run(self) -> list[nodes.Node]:
-        from comparisons.config import preset_names
+        from comparisons.tooling.config import preset_names
 
         out: list[nodes.Node] = []
-        folder = resources.files("comparisons") / "presets"
+        folder = resources.files("comparisons.tooling") / "presets"
         for name in preset_names():
             text = (folder / f"{name}.toml").read_text().rstrip()
-            label = f"comparisons/presets/{name}.toml"
+            label = f"comparisons/tooling/presets/{name}.toml"
             out.append(nodes.paragraph("", "", nodes.strong(name, name), nodes.Text(": "),
                                        nodes.literal(label, label)))
             out.append(nodes.literal_block(text, text, language="toml"))

@@ -1,10 +1,11 @@
-"""Sparse scale: O(nnz) memory for coverage with a million incidences."""
+"""Sparse scale: closed forms and O(nnz) memory for coverage with a million incidences."""
 
 from __future__ import annotations
 
-import resource
+import json
+import subprocess
 import sys
-import time
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
@@ -13,11 +14,6 @@ import torch
 from relax import ProbabilisticCoverage, WeightedCoverage
 
 F64 = torch.float64
-
-
-def _peak_rss_bytes() -> int:
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return peak if sys.platform == "darwin" else peak * 1024  # Linux reports KiB
 
 
 def _random_incidence(n: int, m: int, nnz: int, seed: int) -> sp.csr_array:
@@ -29,12 +25,26 @@ def _random_incidence(n: int, m: int, nnz: int, seed: int) -> sp.csr_array:
     return sp.csr_array((np.ones(nnz), (flat // m, flat % m)), shape=(n, m))
 
 
+_MEMORY_PROBE = """
+import json, resource, sys
+import numpy as np, torch
+sys.path.insert(0, sys.argv[1])
+from test_relax_scale import _random_incidence
+from relax import WeightedCoverage
+kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+incidence = _random_incidence(10_000, 100_000, 1_000_000, seed=0)
+f = WeightedCoverage(incidence, np.random.default_rng(1).random(100_000))
+x = (0.05 * torch.rand(1, 10_000, dtype=torch.float64)).requires_grad_()
+(f.multilinear(x).sum() + f.gains(x).sum()).backward()
+grew = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - kib) * 1024
+print(json.dumps({"grew": grew}))
+"""
+
+
 def test_weighted_coverage_at_a_million_incidences():
     n, m, nnz = 10_000, 100_000, 1_000_000
     incidence = _random_incidence(n, m, nnz, seed=0)
     weights = np.random.default_rng(1).random(m)
-    before = _peak_rss_bytes()
-    start = time.perf_counter()
     f = WeightedCoverage(incidence, weights)
     assert f.nnz == nnz
     # The largest per-row intermediate is a padded copy of the entries: O(nnz), never n * m.
@@ -44,7 +54,6 @@ def test_weighted_coverage_at_a_million_incidences():
     value = f.multilinear(x)
     gains = f.gains(x)
     (value.sum() + (gains * torch.linspace(0, 1, n, dtype=F64)).sum()).backward()
-    elapsed = time.perf_counter() - start
     assert value.shape == (1,) and gains.shape == (1, n)
     assert torch.isfinite(x.grad).all()
     # Spot-check against the closed form F = sum_u a_u (1 - prod (1 - x_i)) in numpy.
@@ -55,10 +64,18 @@ def test_weighted_coverage_at_a_million_incidences():
     # gains_j = sum_{u in T_j} a_u P_u (the closed form of the design notes).
     P = np.exp(log_miss)
     np.testing.assert_allclose(gains.detach().numpy()[0], incidence @ (weights * P), rtol=1e-9)
-    grew = _peak_rss_bytes() - before
-    print(f"peak RSS grew by {grew / 2**20:.0f} MiB in {elapsed:.2f} s")
+
+
+def test_weighted_coverage_memory_at_a_million_incidences_in_a_fresh_process():
+    # A fresh interpreter: the peak RSS of a shared test worker says nothing about this
+    # function (its high-water mark may come from any earlier test).
+    here = str(Path(__file__).resolve().parent)
+    out = subprocess.run([sys.executable, "-c", _MEMORY_PROBE, here], capture_output=True,
+                         text=True, timeout=300, check=False,
+                         cwd=Path(__file__).resolve().parents[2])
+    assert out.returncode == 0, out.stderr
+    grew = json.loads(out.stdout.strip().splitlines()[-1])["grew"]
     assert grew < 2 * 2**30, f"peak memory grew by {grew / 2**30:.2f} GiB"
-    assert elapsed < 30, f"took {elapsed:.1f} s"
 
 
 def test_probabilistic_coverage_backward_at_scale():

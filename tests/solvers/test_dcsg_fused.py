@@ -141,14 +141,18 @@ def test_fused_option_routes_and_rejects():
     rng = np.random.default_rng(58)
     problem, W = _instance(rng, 6, 14, 0.35, 3, batch=(1,))
     w = W.clone().requires_grad_()
-    auto = make("dcsg", problem, noise=False)(w)
-    assert "FusedDCSG" in type(auto.grad_fn).__name__
-    torch_path = make("dcsg", problem, noise=False, fused=False)(w)
-    assert "UnrolledDCSG" in type(torch_path.grad_fn).__name__
+    auto, torch_path = make("dcsg", problem, noise=False), make("dcsg", problem, noise=False,
+                                                                fused=False)
+    assert auto.plan(w) == "fused" and torch_path.plan(w) == "torch"
+    # Both engines give the same values and gradients.
+    torch.testing.assert_close(auto(w), torch_path(w), rtol=1e-12, atol=1e-12)
+    (g_auto,) = torch.autograd.grad(auto(w).sum(), w)
+    (g_torch,) = torch.autograd.grad(torch_path(w).sum(), w)
+    torch.testing.assert_close(g_auto, g_torch, rtol=1e-9, atol=1e-12)
     facility = Problem(relax.FacilityLocation(rng.random((6, 4))), k=2, lam=0.5)
     with pytest.raises(ValueError, match=r"fused: .*coverage layout"):
         make("dcsg", facility, fused=True)(W)
-    assert "UnrolledDCSG" in type(make("dcsg", facility, noise=False)(w).grad_fn).__name__
+    assert make("dcsg", facility, noise=False).plan(w) == "torch"
     with pytest.raises(TypeError, match="fused"):
         make("dcsg", problem, fused="yes")
     assert "on meta" in fused_obstacle(problem, torch.empty(6, device="meta"))
@@ -160,8 +164,9 @@ def test_without_numba_the_torch_path_runs(monkeypatch):
     problem, W = _instance(rng, 6, 14, 0.35, 3, batch=(1,))
     monkeypatch.setattr(dcsg_fused, "numba", None)
     w = W.clone().requires_grad_()
-    x = make("dcsg", problem, noise=False)(w)
-    assert "UnrolledDCSG" in type(x.grad_fn).__name__
+    solver = make("dcsg", problem, noise=False)
+    assert solver.plan(w) == "torch"
+    x = solver(w)
     with pytest.raises(ValueError, match="numba is not installed"):
         make("dcsg", problem, fused=True)(W)
     ref = unroll(problem, W, 0.1, False, None)
@@ -206,7 +211,7 @@ def test_auto_routing_sends_large_batches_to_the_torch_path():
     big = W.expand(limit + 1, 6).clone().requires_grad_()
     small = W.expand(limit, 6).clone().requires_grad_()
     solver = make("dcsg", problem, noise=False)
-    assert "UnrolledDCSG" in type(solver(big).grad_fn).__name__
-    assert "FusedDCSG" in type(solver(small).grad_fn).__name__
+    assert solver.plan(big) == "torch" and solver.plan(small) == "fused"
     forced = make("dcsg", problem, noise=False, fused=True)
-    assert "FusedDCSG" in type(forced(big).grad_fn).__name__
+    assert forced.plan(big) == "fused"
+    torch.testing.assert_close(solver(big), forced(big), rtol=1e-12, atol=1e-12)

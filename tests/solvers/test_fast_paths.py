@@ -9,10 +9,10 @@ import scipy.sparse as sp
 import torch
 
 import relax
+from relax._kernels.coverage_state import CoverageGreedyState
+from relax._kernels.row_products import RowProducts
+from relax._kernels.segments import SparseOperator
 from relax.base import GreedyState
-from relax.coverage import CoverageGreedyState
-from relax.row_products import RowProducts
-from relax.segments import SparseOperator
 from solvers import Problem, make
 from solvers.dcsg import unroll
 from solvers.discrete import greedy_select, lazy_cost_scaled_greedy
@@ -371,9 +371,9 @@ def _check_fused_against_unroll(problem: Problem, W: torch.Tensor, tau: float, h
     against the recorded :func:`unroll`: values and gradients along a random probe."""
     solver = make("dcsg", problem, tau=tau, hard=hard, noise=noise, seed=3, fused=compiled)
     w = W.clone().requires_grad_()
+    assert solver.plan(w) == ("fused" if compiled else "torch")
     x = solver(w)
-    path = "FusedDCSG" if compiled else "UnrolledDCSG"
-    assert x.grad_fn is not None and path in type(x.grad_fn).__name__
+    assert x.grad_fn is not None
     # A solver seeded alike draws the same noise as the call above.
     solver_ref = make("dcsg", problem, tau=tau, hard=hard, noise=noise, seed=3)
     w_ref = W.clone().requires_grad_()
@@ -397,8 +397,10 @@ def test_fused_dcsg_double_backward_and_no_grad_paths():
     torch.testing.assert_close(quiet, solver(W.clone().requires_grad_()).detach())
     # Monte Carlo gains differ per call: recorded by autograd, never hand-differentiated.
     mc = Problem(relax.MonteCarlo(problem.f, samples=64, generator=0), k=3, lam=0.8)
-    x = make("dcsg", mc, tau=1.0, noise=False)(W.clone().requires_grad_())
-    assert "UnrolledDCSG" not in type(x.grad_fn).__name__
+    recorded = make("dcsg", mc, tau=1.0, noise=False)
+    assert recorded.plan(W) == "recorded"
+    x = recorded(W.clone().requires_grad_())
+    assert x.grad_fn is not None
 
 
 @pytest.mark.parametrize("kind", ["coverage", "probabilistic"])

@@ -8,11 +8,11 @@ from pathlib import Path
 
 import pytest
 
-import comparisons.experiments as experiments
-from comparisons.config import ConfigError, load_config, preset_names
-from comparisons.runner import run_cell, run_sweep
-from comparisons.store import COLUMNS, ResultStore
-from comparisons.training import TrainingDivergedError
+import comparisons.learning.experiments as experiments
+from comparisons.learning.training import TrainingDivergedError
+from comparisons.tooling.config import ConfigError, load_config, preset_names
+from comparisons.tooling.runner import run_cell, run_sweep
+from comparisons.tooling.store import COLUMNS, ResultStore
 
 TINY = {"n": 5, "k": 2, "d": 3, "n_train": 12, "n_val": 12, "n_test": 20, "epochs": 1}
 
@@ -83,8 +83,8 @@ def test_saved_predictions_reproduce_the_stored_regret(tmp_path: Path) -> None:
     import numpy as np
     import torch
 
-    from comparisons.instances import load_instance
-    from comparisons.metrics import evaluate
+    from comparisons.learning.metrics import evaluate
+    from comparisons.tooling.instances import load_instance
 
     cfg = load_config(None, {"solver": ["mse", "oracle", "dcsg"], "save_predictions": True,
                              **TINY})

@@ -23,10 +23,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from comparisons.experiments import REFERENCES
-from comparisons.metrics import DECIDE_RULES
-from comparisons.models import MODELS
-from comparisons.scenarios import KINDS
+from comparisons.learning.experiments import REFERENCES
+from comparisons.learning.metrics import DECIDE_RULES
+from comparisons.learning.models import MODELS
+from comparisons.learning.scenarios import KINDS
 from solvers import available, get
 from solvers.discrete import MAX_EXACT_N
 from solvers.options import parse_options
@@ -71,6 +71,7 @@ RUN_KEYS: dict[str, tuple[type, Any]] = {
     "workers": (int, 2),
     "ray_address": (str, ""),
     "save_predictions": (bool, False),
+    "description": (str, ""),
 }
 EXECUTORS = ("local", "process", "ray")
 # Grid axes in the order cells are enumerated (slowest first).
@@ -139,15 +140,15 @@ class SweepConfig:
 
 
 def preset_names() -> list[str]:
-    """The shipped presets (``comparisons/presets/*.toml``)."""
-    folder = resources.files("comparisons") / "presets"
+    """The shipped presets (``comparisons/tooling/presets/*.toml``)."""
+    folder = resources.files("comparisons.tooling") / "presets"
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
 def _read_toml(source: str | Path) -> dict[str, Any]:
     name = str(source)
     if name in preset_names():
-        text = (resources.files("comparisons") / "presets" / f"{name}.toml").read_text()
+        text = (resources.files("comparisons.tooling") / "presets" / f"{name}.toml").read_text()
     else:
         path = Path(source)
         if not path.is_file():

@@ -1,4 +1,4 @@
-"""Scratch buffers and the subnormal-flushing mode (relax.workspace, relax.denormals)."""
+"""Scratch buffers and the subnormal-flushing mode (relax._kernels.workspace, relax.denormals)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import threading
 import pytest
 import torch
 
-from relax import workspace
+from relax._kernels import workspace
 from relax.denormals import flush_denormals, flushing
 
 

@@ -21,7 +21,7 @@ from typing import Any
 
 import click
 
-from comparisons.config import CELL_KEYS, ConfigError, load_config, preset_names
+from comparisons.tooling.config import CELL_KEYS, ConfigError, load_config, preset_names
 
 __all__ = ["main"]
 
@@ -117,10 +117,10 @@ def compare_cmd(config: str | None, run_dir: Path | None, executor: str | None,
     CONFIG is a preset (quick, paper, ...) or a TOML file whose keys equal these flags.
     With no CONFIG and no flags, runs the `quick` preset into runs/quick/.
     """
-    from comparisons.report import write_report
-    from comparisons.report_e3 import summary_table
-    from comparisons.runner import run_sweep
-    from comparisons.store import ResultStore
+    from comparisons.tooling.report import write_report
+    from comparisons.tooling.report_e3 import summary_table
+    from comparisons.tooling.runner import run_sweep
+    from comparisons.tooling.store import ResultStore
 
     overrides: dict[str, Any] = {k: _parse_list(k, CELL_KEYS[k][0], v)
                                  for k, v in grid.items() if v is not None}
@@ -182,10 +182,10 @@ def experiment_cmd(which: str, run_dir: Path | None, instances: int, sweep_insta
                    tau: float | None, n_train: int, epochs: int, seed: int, seeds: int,
                    no_report: bool) -> None:
     """The seed's E1 (D-CSG vs CSG vs NG) or E2 (the qualitative example)."""
-    from comparisons.experiments import e1_algorithms, e1_cost_sweep, e2_qualitative
-    from comparisons.report import write_report
-    from comparisons.runner import write_experiment_manifest
-    from comparisons.store import ResultStore
+    from comparisons.learning.experiments import e1_algorithms, e1_cost_sweep, e2_qualitative
+    from comparisons.tooling.report import write_report
+    from comparisons.tooling.runner import write_experiment_manifest
+    from comparisons.tooling.store import ResultStore
 
     run_dir = run_dir or Path("runs") / which
     start = time.perf_counter()
@@ -235,7 +235,7 @@ def experiment_cmd(which: str, run_dir: Path | None, instances: int, sweep_insta
               help="output folder (default RUN_DIR/report)")
 def report_cmd(run_dir: Path, out: Path | None) -> None:
     """Markdown pages and PNG figures from a stored run."""
-    from comparisons.report import write_report
+    from comparisons.tooling.report import write_report
 
     try:
         pages = write_report(run_dir, out)
@@ -264,7 +264,7 @@ def solve_cmd(instance: Path, solver_name: str, options: tuple[str, ...]) -> Non
     """Solve one instance file (JSON or .npz) and print the result as JSON."""
     import torch
 
-    from comparisons.instances import InstanceError, load_instance
+    from comparisons.tooling.instances import InstanceError, load_instance
     from solvers import make
 
     try:
@@ -291,7 +291,7 @@ def solve_cmd(instance: Path, solver_name: str, options: tuple[str, ...]) -> Non
 @click.option("--only", default=None, help="comma list of benchmarks (B1,B2,B3,B4)")
 def bench_cmd(out: Path, tiny: bool, only: str | None) -> None:
     """Benchmarks: ratios against a baseline measured in the same process."""
-    from comparisons.bench import run_benchmarks
+    from comparisons.tooling.bench import run_benchmarks
 
     names = None if only is None else [s.strip().upper() for s in only.split(",")]
     try:

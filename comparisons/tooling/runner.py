@@ -31,8 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from comparisons.config import Cell, ConfigError, SweepConfig
-from comparisons.store import ResultStore
+from comparisons.tooling.config import Cell, ConfigError, SweepConfig
+from comparisons.tooling.store import ResultStore
 
 __all__ = ["SweepResult", "instance_file_name", "manifest", "run_cell", "run_sweep",
            "write_experiment_manifest"]
@@ -58,8 +58,8 @@ def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
     """
     import torch
 
-    from comparisons.experiments import e3_cell, loss_of, setting
-    from comparisons.instances import instance_dict
+    from comparisons.learning.experiments import e3_cell, loss_of, setting
+    from comparisons.tooling.instances import instance_dict
 
     params = dict(cell["params"])
     torch.set_num_threads(int(params.pop("threads", 1)))
@@ -205,7 +205,8 @@ def _check_manifest(run_dir: Path, config: SweepConfig) -> None:
     path = run_dir / "manifest.json"
     if path.exists():
         try:
-            stored = json.loads(path.read_text())["config"]
+            info = json.loads(path.read_text())
+            stored = info["config"]
         except (json.JSONDecodeError, KeyError, TypeError):
             raise ConfigError(f"run_dir: {path} is not a diffsub manifest; use a new "
                               "run directory") from None
@@ -213,6 +214,12 @@ def _check_manifest(run_dir: Path, config: SweepConfig) -> None:
             raise ConfigError(f"run_dir: {run_dir} holds a run of a different config; "
                               "rerun with the same config to resume, or choose a new "
                               "--run-dir")
+        # A resume may run with other settings (executor, workers, description) and other
+        # code: the manifest keeps the latest settings and a log of every resume's commit.
+        info["run"] = config.run
+        info.setdefault("resumed", []).append({"git_commit": _git_commit(),
+                                               "at": _now()})
+        _write_json_atomic(path, info)
         return
     run_dir.mkdir(parents=True, exist_ok=True)
     _write_json_atomic(path, manifest(config))
@@ -226,7 +233,7 @@ def write_experiment_manifest(run_dir: str | Path, experiment: str,
     path = run_dir / "manifest.json"
     info = json.loads(path.read_text()) if path.exists() else None
     if not isinstance(info, dict):
-        from comparisons.config import load_config
+        from comparisons.tooling.config import load_config
 
         info = manifest(load_config(None))
         info["config"] = None

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from comparisons.data import make_dataset
-from comparisons.experiments import (
+from comparisons.learning.data import make_dataset
+from comparisons.learning.experiments import (
     E2_BOUNDARY,
     SCALES,
     best_scale,
@@ -18,7 +18,7 @@ from comparisons.experiments import (
     e3_cell,
     setting,
 )
-from comparisons.training import validation_value
+from comparisons.learning.training import validation_value
 
 
 def test_e1_records() -> None:
@@ -102,7 +102,7 @@ def test_mse_scaled_is_mse_times_the_validation_best_scale() -> None:
 def test_predictions_reproduce_the_record() -> None:
     import torch
 
-    from comparisons.metrics import evaluate
+    from comparisons.learning.metrics import evaluate
 
     rec = e3_cell(solver="dcsg", return_predictions=True, **TINY)
     p = rec["predictions"]

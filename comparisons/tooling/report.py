@@ -31,8 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from comparisons.report_e3 import e3_page, noise_page, solver_order, summary_table
-from comparisons.store import ResultStore
+from comparisons.tooling.report_e3 import e3_page, noise_page, solver_order, summary_table
+from comparisons.tooling.store import ResultStore
 
 __all__ = ["summary_table", "write_report"]
 
@@ -224,8 +224,9 @@ def _e1(records: list[dict[str, Any]], out: Path, footer: str,
                    _table(["ratio", "mean", "median", "std", "min", "max"], rows) +
                    f"\n\nOn these costs naive greedy's value is above CSG's on "
                    f"{better:.0%} of the instances (mean NG/CSG {g.mean():.3f}): the seed's "
-                   "\"NG is worse\" does not hold here; the cost sweep below shows where it "
-                   "holds.")
+                   f"\"NG is worse\" {'does not hold' if g.mean() > 1 else 'holds'} on these "
+                   "instances; the cost sweep below shows how the comparison depends on the "
+                   "cost level.")
     r0 = records[0]
     page = out / "e1_algorithms.md"
     page.write_text(
@@ -250,7 +251,7 @@ def _e1(records: list[dict[str, Any]], out: Path, footer: str,
 def _e2(records: list[dict[str, Any]], out: Path, footer: str) -> Path:
     import torch
 
-    from comparisons.experiments import e2_ground_truth
+    from comparisons.learning.experiments import e2_ground_truth
 
     plt = _plt()
     seeds = sorted({r.get("seed", 0) for r in records})
@@ -379,7 +380,7 @@ def _b3_figure(result: dict[str, Any], out: Path) -> str:
 
 def _performance(bench_json: Path, out: Path) -> Path:
     """``performance.md`` (and its figures) from a ``diffsub bench`` result."""
-    from comparisons.bench import render_markdown
+    from comparisons.tooling.bench import render_markdown
 
     report = json.loads(bench_json.read_text())
     figures: dict[str, str] = {}
@@ -393,6 +394,14 @@ def _performance(bench_json: Path, out: Path) -> Path:
     if bench_json.resolve() != (out / "bench.json").resolve():
         (out / "bench.json").write_text(bench_json.read_text())
     return page
+
+
+def _description(run_dir: Path) -> str:
+    """The run's ``description`` (a run key), as a paragraph for the top of its pages."""
+    path = run_dir / "manifest.json"
+    info = json.loads(path.read_text()) if path.exists() else {}
+    text = str(info.get("run", {}).get("description") or "").strip()
+    return text + "\n\n" if text else ""
 
 
 def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
@@ -413,12 +422,13 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> list
         ok = [r for r in rows if r["status"] == "ok"]
         footer = _footer(run_dir, rows)
         names = []
+        preamble = _description(run_dir)
         if ok and len({r.get("noise") for r in ok}) > 1:
-            pages.append(noise_page(ok, out, footer, _save, _plt()))
+            pages.append(noise_page(ok, out, footer, _save, _plt(), preamble))
             store.export_csv(out / "noise_study.csv")
             names.append(f"e3_{run_dir.name}")
         elif ok:
-            pages.append(e3_page(ok, out, footer, _save, _plt()))
+            pages.append(e3_page(ok, out, footer, _save, _plt(), preamble))
             pages.append(_runtime(ok, out, footer))
             store.export_csv(out / "results.csv")
             names.append(f"e3_{run_dir.name}")

@@ -1,11 +1,11 @@
-"""Leave-one-out products and their tangents against brute force (relax.products)."""
+"""Leave-one-out products and their tangents against brute force (relax._kernels.products)."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from relax.products import GroupLayout, leave_one_out, leave_one_out_tangent, swap_index
+from relax._kernels.products import GroupLayout, leave_one_out, leave_one_out_tangent, swap_index
 
 F64 = torch.float64
 LAYOUTS = [((3, 2),), ((2, 4),), ((4, 2), (3, 4), (2, 8)), ((1, 2), (2, 16)),

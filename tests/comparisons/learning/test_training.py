@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from comparisons.data import make_cost_map, make_dataset
-from comparisons.models import MODELS, make_model
-from comparisons.scenarios import make_scenario
-from comparisons.training import TrainingDivergedError, predict, train, validation_value
+from comparisons.learning.data import make_cost_map, make_dataset
+from comparisons.learning.models import MODELS, make_model
+from comparisons.learning.scenarios import make_scenario
+from comparisons.learning.training import TrainingDivergedError, predict, train, validation_value
 from solvers import Problem
 
 

@@ -22,7 +22,7 @@ ENV = {**os.environ, "PYTHONWARNINGS": "ignore"}
 
 def diffsub(*args: str, cwd: Path | None = None, timeout: float = 300
             ) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "comparisons.cli", *args], cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "comparisons.tooling.cli", *args], cwd=cwd,
                           capture_output=True, text=True, timeout=timeout, env=ENV,
                           check=False)
 
@@ -125,7 +125,7 @@ def test_sigkill_at_random_moments_then_resume(tmp_path: Path) -> None:
     """Five SIGKILLs mid-sweep, each followed by a resume: one row per cell, file sound."""
     run = tmp_path / "run"
     slow = [a if a != "2" else "6" for a in TINY]  # 6 epochs per cell
-    args = [sys.executable, "-m", "comparisons.cli", "compare", "--solver", "mse,dcsg",
+    args = [sys.executable, "-m", "comparisons.tooling.cli", "compare", "--solver", "mse,dcsg",
             "--seed", "0,1,2,3,4", "--run-dir", str(run), *slow]
     rng = random.Random(1234)
     counts = []

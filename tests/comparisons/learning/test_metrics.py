@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from comparisons.metrics import (
+from comparisons.learning.metrics import (
     check_decide,
     decide,
     evaluate,

@@ -3,7 +3,7 @@
 ``e3_page`` writes ``e3_regret.md`` (one section per model) and ``noise_page`` writes
 ``noise_study.md`` for a run whose grid spans several noise levels; ``summary_table`` is
 what ``diffsub compare`` prints. Every figure is mean regret with its 95% confidence
-interval over replicates (data seed x instance seed); see :mod:`comparisons.statistics`.
+interval over replicates (data seed x instance seed); see :mod:`comparisons.learning.statistics`.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from comparisons.experiments import REFERENCES
-from comparisons.statistics import Interval, group_rows, mean_interval, paired_difference
+from comparisons.learning.experiments import REFERENCES
+from comparisons.learning.statistics import Interval, group_rows, mean_interval, paired_difference
 
 __all__ = ["METRIC_TEXT", "e3_page", "noise_page", "solver_order", "summary_table"]
 
@@ -98,20 +98,53 @@ def _draw(ax: Any, rows: Rows, solvers: list[str], sizes: list[int], title: str)
     ax.legend(fontsize=7, ncol=2)
 
 
+def _coverage_text(rows: Rows, solvers: list[str], sizes: list[int]) -> str:
+    """How many replicates each solver has, and at which sizes where not at all."""
+    parts = []
+    for s in solvers:
+        mine = [r for r in rows if r["solver"] == s]
+        reps = len({(r["seed"], r.get("instance_seed")) for r in mine})
+        at = sorted({r["n_train"] for r in mine})
+        where = "" if at == sizes else f" at n_train {', '.join(map(str, at))} only"
+        parts.append(f"{s} {reps}{where}")
+    return "; ".join(parts)
+
+
+def _epochs_table(rows: Rows, solvers: list[str]) -> str:
+    """Which epoch model selection kept (0 is the untrained network)."""
+    body = []
+    for s in solvers:
+        epochs = [r["best_epoch"] for r in rows if r["solver"] == s
+                  and r.get("best_val_value") is not None]
+        if not epochs:
+            continue
+        body.append([s, f"{np.median(epochs):g}", f"{np.mean(np.asarray(epochs) == 0):.0%}",
+                     str(len(epochs))])
+    if not body:
+        return ""
+    scales = [r["scale"] for r in rows if r["solver"] == "mse-scaled" and r.get("scale")]
+    scale_text = ""
+    if scales:
+        scale_text = (f" `mse-scaled`'s scalar on the MSE predictions: median "
+                      f"{np.median(scales):.3f}, from {min(scales):.3f} to {max(scales):.3f} "
+                      f"over {len(scales)} cells.")
+    return ("\n### Selected epochs\n\n" +
+            _table(["solver", "median best epoch", "cells keeping epoch 0", "cells"], body) +
+            "\n\nModel selection keeps the epoch with the best mean realized decision value "
+            "on the validation split; epoch 0 is the untrained network." + scale_text + "\n")
+
+
 def _section(rows: Rows, solvers: list[str], sizes: list[int]) -> str:
     regret, paired, seed = _grid_tables(rows, solvers, sizes)
-    replicates = {s: len({(r["seed"], r.get("instance_seed")) for r in rows
-                          if r["solver"] == s}) // max(1, len(sizes)) for s in solvers}
-    counts = ", ".join(f"{s} {c}" for s, c in replicates.items())
     return ("### Regret\n\n" + _table(["n_train", *solvers], regret) +
-            f"\n\nMean [95% CI] over replicates (data seed x instance seed) per cell; "
-            f"replicates per n_train: {counts}.\n\n"
+            "\n\nMean [95% CI] over replicates (data seed x instance seed) per cell. "
+            f"Replicates: {_coverage_text(rows, solvers, sizes)}.\n\n"
             "### Paired difference to two-stage MSE\n\n" +
             _table(["n_train", *[s for s in solvers if s != "mse"]], paired) +
             "\n\n`regret(solver) - regret(mse)` on the same data, mean [95% CI] over shared "
             "replicates; negative is better than MSE; `*` marks an interval that excludes "
-            "0.\n\n### The seed's metric\n\n" + _table(["n_train", *solvers], seed) +
-            f"\n\n{SEED_TEXT}\n")
+            "0.\n" + _epochs_table(rows, solvers) + "\n### The seed's metric\n\n" +
+            _table(["n_train", *solvers], seed) + f"\n\n{SEED_TEXT}\n")
 
 
 def _settings(rows: Rows) -> str:
@@ -188,7 +221,8 @@ def noise_page(rows: Rows, out: Path, footer: str, save: Callable[..., None], pl
                         _table(["noise", *solvers], body) +
                         "\n\n### Paired difference to two-stage MSE\n\n" +
                         _table(["noise", *[s for s in solvers if s != "mse"]], paired) +
-                        "\n\nMean [95% CI] over seeds; `*`: the interval excludes 0.\n")
+                        "\n\nMean [95% CI] over seeds; `*`: the interval excludes 0.\n" +
+                        _epochs_table(group, solvers))
     save(plt, fig, out, "noise_study.png")
     page = out / "noise_study.md"
     page.write_text("# Noise study: regret against the training data's noise\n\n" +

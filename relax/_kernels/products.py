@@ -39,7 +39,7 @@ from functools import cached_property
 
 import torch
 
-from relax.workspace import scratch
+from relax._kernels.workspace import scratch
 
 __all__ = ["GroupLayout", "leave_one_out", "leave_one_out_tangent"]
 

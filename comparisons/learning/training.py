@@ -1,11 +1,11 @@
 """Two-stage (MSE) and decision-oriented (DOL) training of a cost predictor.
 
 Two-stage: minimize ``||h_theta(z) - w||^2``. DOL: minimize the decision loss
+(:class:`~comparisons.learning.losses.DecisionLoss`)
 
     L(theta) = -( F(x_hat) - lam * w.x_hat ),   x_hat = solver(h_theta(z)),
 
-the second term of the seed's loss ``g(x*(w), w) - g(x_hat, w)`` (the first does not
-depend on theta), optionally plus ``mse_weight * MSE``. Model selection, for every loss:
+optionally plus ``mse_weight * MSE``. Model selection, for every loss:
 before training (epoch 0) and after every epoch, the validation split's mean realized
 decision value ``g(S(w_hat), w_val)`` is measured (``S`` the deciding rule, CSG by
 default; observed validation costs, an unbiased estimate since ``g`` is linear in ``w``)
@@ -28,8 +28,9 @@ from typing import Any
 import torch
 from torch import nn
 
-from comparisons.data import Dataset
-from comparisons.metrics import check_decide, decide
+from comparisons.learning.data import Dataset
+from comparisons.learning.losses import DecisionLoss, mse_loss
+from comparisons.learning.metrics import check_decide, decide
 from relax.validation import check_positive_int, check_real
 from solvers import Problem, Solver, make, options_of
 
@@ -93,7 +94,7 @@ def train(model: nn.Module, data: Dataset, problem: Problem, loss: str = "mse",
 
     Args:
         model: maps contexts ``(B, d)`` to non-negative costs ``(B, n)``.
-        data: train/validation splits (see :func:`comparisons.data.make_dataset`).
+        data: train/validation splits (see :func:`comparisons.learning.data.make_dataset`).
         problem: the decision problem costs are fed to.
         loss: ``"mse"`` (two-stage) or ``"dol"`` (decision-oriented).
         solver: for DOL, a registered differentiable solver name or a built solver.
@@ -132,12 +133,14 @@ def train(model: nn.Module, data: Dataset, problem: Problem, loss: str = "mse",
     elif solver is not None and solver_options:
         raise ValueError("solver_options: given but loss='mse' uses no solver")
 
+    loss_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] = (
+        mse_loss if layer is None else DecisionLoss(problem, layer, mse_weight))
     z, w = data.train.z, data.train.w
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     gen = torch.Generator().manual_seed(int(seed))
     history = History()
     best_state = copy.deepcopy(model.state_dict())
-    forward_s = backward_s = 0.0
+    backward_s = 0.0
     start = time.perf_counter()
 
     def validate(epoch: int) -> None:
@@ -158,16 +161,7 @@ def train(model: nn.Module, data: Dataset, problem: Problem, loss: str = "mse",
         total = 0.0
         for idx in order.split(batch_size):
             zb, wb = z[idx], w[idx]
-            w_hat = model(zb)
-            if layer is None:
-                objective = ((w_hat - wb) ** 2).mean()
-            else:
-                t0 = time.perf_counter()
-                x_hat = layer(w_hat)
-                forward_s += time.perf_counter() - t0
-                objective = -problem.relaxed(x_hat, wb).mean()
-                if mse_weight:
-                    objective = objective + mse_weight * ((w_hat - wb) ** 2).mean()
+            objective = loss_fn(model(zb), wb)
             _check_finite(objective.detach(), "the training loss", epoch)
             optimizer.zero_grad()
             t0 = time.perf_counter()
@@ -184,6 +178,7 @@ def train(model: nn.Module, data: Dataset, problem: Problem, loss: str = "mse",
     model.eval()
     history.train_seconds = time.perf_counter() - start
     if history.steps:
+        forward_s = loss_fn.forward_seconds if isinstance(loss_fn, DecisionLoss) else 0.0
         history.forward_ms = 1e3 * forward_s / history.steps
         history.backward_ms = 1e3 * backward_s / history.steps
     return history

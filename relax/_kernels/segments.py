@@ -25,8 +25,17 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["Bucket", "Compressed", "Segments", "SparseOperator", "exclusive_cumprod",
-           "exclusive_cumsum", "expand_ranges", "gather_rows"]
+__all__ = [
+    "Bucket",
+    "Compressed",
+    "Segments",
+    "SparseOperator",
+    "exclusive_cumprod",
+    "exclusive_cumsum",
+    "expand_ranges",
+    "gather_rows",
+    "segment_reduce",
+]
 
 # Merge a bucket into the next wider one when that pads at most this many extra entries:
 # a bucket costs a few kernel launches per evaluation (microseconds), an entry nanoseconds.
@@ -414,3 +423,13 @@ def exclusive_cumsum(t: torch.Tensor, reverse: bool = False) -> torch.Tensor:
         flipped = t.flip(-1)
         return torch.cat([zeros, flipped[..., :-1]], -1).cumsum(-1).flip(-1)
     return torch.cat([zeros, t[..., :-1]], -1).cumsum(-1)
+
+
+def segment_reduce(data: torch.Tensor, reduce: str, lengths: torch.Tensor) -> torch.Tensor:
+    """``torch.segment_reduce`` over consecutive groups, also when there is no data at all."""
+    if data.numel() == 0:
+        fill = 1.0 if reduce == "prod" else 0.0
+        # Keep the graph: an empty reduction of ``data`` plus the identity.
+        return data.sum() * 0 + torch.full(lengths.shape, fill, dtype=data.dtype,
+                                           device=data.device)
+    return torch.segment_reduce(data, reduce, lengths=lengths)

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from comparisons import bench
+from comparisons.tooling import bench
+from comparisons.tooling.bench import b3, harness
 
 ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONWARNINGS": "ignore"}
@@ -63,11 +64,11 @@ def check_report(report: dict, names: list[str]) -> None:
                 assert r["total_ratio_to_dcsg"] == pytest.approx(1.0)
     if "B3" in names:
         b3 = report["benchmarks"]["B3"]
-        assert {r["case"] for r in b3["rows"]} == set(bench.B3_CASES)
+        assert {r["case"] for r in b3["rows"]} == set(b3.B3_CASES)
         measured = [r for r in b3["rows"] if r["peak_rss_mib"] is not None]
         assert measured, "no case had its peak memory measured"
         assert all(r["peak_rss_mib"] > 0 and r["extra_rss_mib"] >= 0 for r in measured)
-        assert set(b3["scaling_exponent"]) == set(bench.B3_CASES)
+        assert set(b3["scaling_exponent"]) == set(b3.B3_CASES)
         for size in b3["sizes"]:
             changes = size["dcsg_step_changes"]
             assert changes["steps"] == b3["settings"]["k"]
@@ -88,7 +89,7 @@ def check_report(report: dict, names: list[str]) -> None:
         prob = b3["probabilistic_rows"]
         assert [(r["n"], r["case"]) for r in prob] == [
             (n, case) for n, _, _ in b3["settings"]["sizes"]
-            for case in bench.B3_PROBABILISTIC_CASES]
+            for case in b3.B3_PROBABILISTIC_CASES]
         for r in prob:
             assert r["seconds"] > 0 and r["ratio_to_csg"] > 0
             assert (r["backward_seconds"] is None) == (r["case"] == "csg")
@@ -122,7 +123,7 @@ def test_tiny_run_through_the_function(tmp_path: Path) -> None:
     summary = "\n".join(lines)
     assert "target:" in summary and "bench.json" in summary
     # The report turns the folder into the docs page, with figures drawn from bench.json.
-    from comparisons.report import write_report
+    from comparisons.tooling.report import write_report
 
     pages = write_report(tmp_path / "out", tmp_path / "site")
     assert pages == [tmp_path / "site" / "performance.md"]
@@ -138,7 +139,8 @@ def test_tiny_run_through_the_function(tmp_path: Path) -> None:
 
 def test_tiny_run_through_the_cli(tmp_path: Path) -> None:
     out = tmp_path / "cli"
-    done = subprocess.run([sys.executable, "-m", "comparisons.cli", "bench", "--tiny", "--out",
+    done = subprocess.run([sys.executable, "-m", "comparisons.tooling.cli", "bench", "--tiny",
+                           "--out",
                            str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600,
                           env=ENV, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -150,23 +152,25 @@ def test_only_selects_and_module_entry_point(tmp_path: Path) -> None:
     report = bench.run_benchmarks(tmp_path / "a", tiny=True, only=["b1"], echo=lambda s: None)
     assert list(report["benchmarks"]) == ["B1"]
     check_files(tmp_path / "a", ["B1"])
-    done = subprocess.run([sys.executable, "-m", "comparisons.bench", "--tiny", "--only", "B1",
+    done = subprocess.run([sys.executable, "-m", "comparisons.tooling.bench", "--tiny",
+                           "--only", "B1",
                            "--out", str(tmp_path / "b")], cwd=ROOT, capture_output=True,
                           text=True, timeout=300, env=ENV, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
     data = check_files(tmp_path / "b", ["B1"])
-    assert data["meta"]["command"].startswith("python -m comparisons.bench")
+    assert data["meta"]["command"] == "diffsub bench --tiny --only B1"
 
 
 def test_unknown_benchmark_is_a_usage_error(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="B9"):
         bench.run_benchmarks(tmp_path, tiny=True, only=["B1", "B9"])
     assert not (tmp_path / "bench.json").exists()
-    done = subprocess.run([sys.executable, "-m", "comparisons.cli", "bench", "--tiny", "--only",
+    done = subprocess.run([sys.executable, "-m", "comparisons.tooling.cli", "bench", "--tiny",
+                           "--only",
                            "B9", "--out", str(tmp_path)], cwd=ROOT, capture_output=True,
                           text=True, timeout=300, env=ENV, check=False)
     assert done.returncode == 2 and "B9" in done.stderr
-    done = subprocess.run([sys.executable, "-m", "comparisons.bench", "--only", "nope"],
+    done = subprocess.run([sys.executable, "-m", "comparisons.tooling.bench", "--only", "nope"],
                           cwd=ROOT, capture_output=True, text=True, timeout=300, env=ENV,
                           check=False)
     assert done.returncode == 2 and "nope" in done.stderr.lower()
@@ -206,9 +210,9 @@ def test_dcsg_step_changes_match_a_plain_loop() -> None:
     from solvers import Problem
     from solvers.dcsg import unroll
 
-    f, w, _ = bench._b3_instance(40, 120, 600)
+    f, w, _ = harness.b3_instance(40, 120, 600)
     problem = Problem(f, k=6, lam=1.0)
-    changes = bench._dcsg_step_changes(problem, w)
+    changes = b3._dcsg_step_changes(problem, w)
     incidence = f.matrix().toarray() != 0  # (n, m)
     covered = incidence.any(axis=0)
     moved_counts, target_shares = [], []
@@ -239,7 +243,7 @@ def test_b3_rounds_visit_every_size(monkeypatch: pytest.MonkeyPatch) -> None:
 
     monkeypatch.setattr(bench, "_b3_case", fake_case)
     instances = [(n, 0, 0, None, torch.zeros(n), 0.0, n) for n in (3, 7)]
-    times = bench._interleaved_sizes(instances, ("a", "b"), repeats=2)
+    times = b3._interleaved_sizes(instances, ("a", "b"), repeats=2)
     one_round = [(3, "a"), (3, "b"), (7, "a"), (7, "b")]
     assert log == one_round * 3  # the warm-up, then two rounds, each over both sizes
     assert [t["a"]["solve"] for t in times] == [3.0, 7.0]

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from comparisons.data import make_cost_map, make_dataset, selection_sizes
-from comparisons.scenarios import KINDS, make_scenario
+from comparisons.learning.data import make_cost_map, make_dataset, selection_sizes
+from comparisons.learning.scenarios import KINDS, make_scenario
 from relax import is_monotone, is_submodular
 from solvers import Problem
 

@@ -6,7 +6,7 @@
 * E2 (qualitative): the seed's Table I function, k = 2, w3 = 1; linear cost models fit
   by MSE and by DOL; their decision boundaries against the optimal ones.
 * E3 (quantitative): test regret of a trained predictor against the best decision on
-  expected costs (:mod:`comparisons.metrics`), one grid cell at a time (:func:`e3_cell`),
+  expected costs (:mod:`comparisons.learning.metrics`), one grid cell at a time (:func:`e3_cell`),
   for the sweep runner to repeat over solvers x models x sample sizes x seeds, with the
   references ``oracle``, ``constant`` and ``mse-scaled``.
 
@@ -23,11 +23,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from comparisons.data import CostMap, make_cost_map, make_dataset
-from comparisons.metrics import check_decide, evaluate
-from comparisons.models import make_model
-from comparisons.scenarios import make_scenario
-from comparisons.training import History, predict, train, validation_value
+from comparisons.learning.data import CostMap, make_cost_map, make_dataset
+from comparisons.learning.metrics import check_decide, evaluate
+from comparisons.learning.models import make_model
+from comparisons.learning.scenarios import make_scenario
+from comparisons.learning.training import History, predict, train, validation_value
 from relax import TabularFunction
 from solvers import Problem, make
 
@@ -278,7 +278,7 @@ def e3_cell(*, n_train: int, model: str = "nn1", solver: str = "mse",
     ``scale_output`` the predictor's softplus output is multiplied by the training costs'
     per-route mean (computed from the training split only), for MSE and DOL alike.
     Decisions use the rule ``decide``; the record's metrics are those of
-    :func:`comparisons.metrics.evaluate` on the test split's expected costs. With
+    :func:`comparisons.learning.metrics.evaluate` on the test split's expected costs. With
     ``return_predictions`` the record also holds ``predictions``: float64 arrays ``w_hat``,
     ``w`` and ``mu`` of the test split.
     """

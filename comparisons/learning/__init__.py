@@ -1,0 +1,1 @@
+"""The learning library: scenarios, data, predictors, losses, training, metrics, experiments."""

@@ -1,0 +1,1 @@
+"""The tooling: configuration, sweeps, results store, reports, benchmarks and the CLI."""

@@ -1,0 +1,186 @@
+"""Shared pieces of the benchmark suite: sizes, the interleaved-median timer, timed
+cases, random instances, targets and package versions."""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+BENCHMARKS: dict[str, str] = {
+    "B1": "the seed's setting: n = 15, k = 5, one instance",
+    "B2": "batched: 256 instances, n = 100, m = 1000, k = 10",
+    "B3": "scale: n up to 10,000, m = 10 n, up to 10^6 incidences, k = 50",
+    "B4": "a peer: greedy max coverage against apricot",
+}
+
+DTYPE = torch.float32
+Echo = Callable[[str], Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class Sizes:
+    """Problem sizes and repetition counts of one suite run (full or tiny)."""
+
+    b1_repeats: int = 200
+    b2_batch: int = 256
+    b2_n: int = 100
+    b2_m: int = 1000
+    b2_k: int = 10
+    b2_density: float = 0.02
+    b2_convex_rows: int = 16
+    b2_repeats: int = 5
+    b2_convex_repeats: int = 2
+    b3_sizes: tuple[tuple[int, int, int], ...] = ((1_000, 10_000, 100_000),
+                                                 (10_000, 100_000, 1_000_000))
+    b3_k: int = 50
+    b3_repeats: int = 5
+    memory_all_cases: bool = True
+
+
+FULL = Sizes()
+TINY = Sizes(b1_repeats=10, b2_batch=8, b2_n=20, b2_m=100, b2_k=4, b2_density=0.1,
+             b2_convex_rows=2, b2_repeats=2, b2_convex_repeats=1,
+             b3_sizes=((100, 1_000, 5_000), (300, 3_000, 15_000)), b3_k=10, b3_repeats=2,
+             memory_all_cases=False)
+
+
+# ---------------------------------------------------------------------------- timing
+def clock() -> float:
+    return time.perf_counter()
+
+
+def interleaved(cases: dict[str, Callable[[], dict[str, float]]], repeats: int,
+                 warmup: int = 1) -> dict[str, dict[str, float]]:
+    """Run every case ``warmup`` times, then ``repeats`` interleaved rounds.
+
+    Each case returns its phase times (``{"forward": s, "backward": s}`` or
+    ``{"solve": s}``); the result holds, per case and phase, the median over the rounds
+    (and ``"total"``, the median of the per-round sums, where there are several phases).
+    """
+    for _ in range(warmup):
+        for fn in cases.values():
+            fn()
+    samples: dict[str, list[dict[str, float]]] = {name: [] for name in cases}
+    for _ in range(repeats):
+        for name, fn in cases.items():
+            samples[name].append(fn())
+    out: dict[str, dict[str, float]] = {}
+    for name, runs in samples.items():
+        phases = {key: statistics.median(r[key] for r in runs) for key in runs[0]}
+        if len(runs[0]) > 1:
+            phases["total"] = statistics.median(sum(r.values()) for r in runs)
+        phases["rounds"] = len(runs)
+        out[name] = phases
+    return out
+
+
+def timed(fn: Callable[[], Any]) -> Callable[[], dict[str, float]]:
+    def run() -> dict[str, float]:
+        start = clock()
+        fn()
+        return {"solve": clock() - start}
+    return run
+
+
+def timed_forward_backward(solver: Any, w: torch.Tensor, probe: torch.Tensor
+                            ) -> Callable[[], dict[str, float]]:
+    """Forward with gradient tracking, then ``(x * probe).sum().backward()``."""
+    def run() -> dict[str, float]:
+        leaf = w.detach().requires_grad_()
+        start = clock()
+        x = solver(leaf)
+        mid = clock()
+        (x * probe).sum().backward()
+        return {"forward": mid - start, "backward": clock() - mid}
+    return run
+
+
+def timed_forward(solver: Any, w: torch.Tensor) -> Callable[[], dict[str, float]]:
+    def run() -> dict[str, float]:
+        with torch.no_grad():
+            start = clock()
+            solver(w)
+            return {"solve": clock() - start}
+    return run
+
+
+def ratio(a: float | None, b: float | None) -> float | None:
+    if a is None or b is None or b <= 0:
+        return None
+    return a / b
+
+
+# ------------------------------------------------------------------------- instances
+def random_incidence(n: int, m: int, nnz: int, seed: int) -> sp.csr_array:
+    """``nnz`` distinct (element, target) pairs drawn uniformly: a 0/1 ``(n, m)`` matrix."""
+    rng = np.random.default_rng(seed)
+    nnz = min(nnz, n * m)
+    flat = np.unique(rng.integers(0, n * m, size=int(nnz * 1.02) + 16, dtype=np.int64))
+    while flat.size < nnz:  # dense corner cases: top up
+        flat = np.unique(np.concatenate([flat, rng.integers(0, n * m, size=nnz)]))
+    flat = rng.permutation(flat)[:nnz]
+    return sp.csr_array((np.ones(nnz), (flat // m, flat % m)), shape=(n, m))
+
+
+def random_costs(f: Any, rng: np.random.Generator, shape: tuple[int, ...], low: float,
+           high: float) -> torch.Tensor:
+    """Costs a random fraction ``[low, high)`` of each element's singleton value."""
+    single = f.gains(torch.zeros(f.n, dtype=torch.float64)).numpy()
+    return torch.from_numpy(rng.uniform(low, high, shape + (f.n,)) * single).to(DTYPE)
+
+
+def b3_instance(n: int, m: int, nnz: int, kind: str = "coverage"
+                 ) -> tuple[Any, torch.Tensor, float]:
+    """The B3/B4 instance: unweighted coverage (``kind="probabilistic"``: the same
+    incidences with detection probabilities U(0.2, 0.9)) and batch-1 costs; also its
+    build time."""
+    from relax import ProbabilisticCoverage, WeightedCoverage
+
+    incidence = random_incidence(n, m, nnz, seed=n)
+    start = clock()
+    if kind == "probabilistic":
+        incidence.data = np.random.default_rng(n + 2).uniform(0.2, 0.9, incidence.nnz)
+        f: Any = ProbabilisticCoverage(incidence)
+    else:
+        f = WeightedCoverage(incidence)
+    build = clock() - start
+    w = random_costs(f, np.random.default_rng(n + 1), (), 0.05, 0.4)
+    return f, w, build
+
+
+
+
+def make_target(text: str, value: Any, met: bool) -> dict[str, Any]:
+    return {"target": text, "value": value, "met": bool(met)}
+
+
+def version_of(package: str) -> str | None:
+    from importlib import metadata
+
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+
+
+def fmt(value: Any, digits: int = 3) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        if value == 0:
+            return "0"
+        if abs(value) >= 100:
+            return f"{value:,.0f}"
+        return f"{value:.{digits}g}"
+    return str(value)
