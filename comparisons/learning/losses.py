@@ -1,4 +1,4 @@
-"""The training losses: two-stage MSE and the decision-oriented loss through a solver.
+"""The training losses: two-stage MSE and the decision-oriented loss through a solver::
 
     mse(w_hat, w)      = mean (w_hat - w)^2
     decision(w_hat, w) = -mean [ F(x_hat) - lam * w.x_hat ] + mse_weight * mse(w_hat, w),

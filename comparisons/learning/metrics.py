@@ -2,7 +2,7 @@
 
 For test contexts ``z_i`` with expected costs ``mu_i = E[w | z_i]`` and predictions
 ``w_hat_i``, the decision ``S_i = decide(w_hat_i)`` (CSG by default, the seed's rule) is
-scored against the reference decision ``S*_i`` on the expected costs:
+scored against the reference decision ``S*_i`` on the expected costs::
 
     regret = sum_i [ g(S*_i, mu_i) - g(S_i, mu_i) ] / sum_i |g(S*_i, mu_i)|,
 
@@ -12,7 +12,7 @@ enumerated (``n <= 25``), otherwise the best of CSG, naive greedy and distorted 
 per sample ("best known"). Since ``g`` is linear in ``w``, scoring on observed costs ``w``
 where ``mu`` is unknown is unbiased for the same quantity, only noisier.
 
-The seed's metric is kept as ``seed_regret``:
+The seed's metric is kept as ``seed_regret``::
 
     seed_regret = mean_i | g(S_csg(w_i), w_i) - g(S_csg(w_hat_i), w_i) | / g(S_csg(w_i), w_i)
 

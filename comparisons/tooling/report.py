@@ -396,6 +396,32 @@ def _performance(bench_json: Path, out: Path) -> Path:
     return page
 
 
+def _distinct_decisions(run_dir: Path, rows: list[dict[str, Any]]) -> dict[str, int]:
+    """Per cell with saved predictions, how many distinct sets its test decisions are
+    (1: one fixed decision whatever the context). Empty without ``--save-predictions``."""
+    import torch
+
+    from comparisons.learning.metrics import decide
+    from comparisons.tooling.instances import load_instance
+
+    folder = run_dir / "predictions"
+    if not folder.is_dir():
+        return {}
+    problems: dict[str, Any] = {}
+    out = {}
+    for r in rows:
+        path = folder / f"{r['cell_key']}.npz"
+        if not path.exists():
+            continue
+        with np.load(path, allow_pickle=False) as npz:
+            w_hat, name = npz["w_hat"], str(npz["instance"])
+        if name not in problems:
+            problems[name] = load_instance(run_dir / "instances" / name)[0]
+        masks = decide(problems[name], torch.from_numpy(w_hat), r.get("decide") or "csg")
+        out[r["cell_key"]] = len({tuple(m) for m in masks.to(torch.int8).tolist()})
+    return out
+
+
 def _description(run_dir: Path) -> str:
     """The run's ``description`` (a run key), as a paragraph for the top of its pages."""
     path = run_dir / "manifest.json"
@@ -428,7 +454,8 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> list
             store.export_csv(out / "noise_study.csv")
             names.append(f"e3_{run_dir.name}")
         elif ok:
-            pages.append(e3_page(ok, out, footer, _save, _plt(), preamble))
+            pages.append(e3_page(ok, out, footer, _save, _plt(), preamble,
+                                 _distinct_decisions(run_dir, ok)))
             pages.append(_runtime(ok, out, footer))
             store.export_csv(out / "results.csv")
             names.append(f"e3_{run_dir.name}")

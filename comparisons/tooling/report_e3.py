@@ -134,7 +134,30 @@ def _epochs_table(rows: Rows, solvers: list[str]) -> str:
             "on the validation split; epoch 0 is the untrained network." + scale_text + "\n")
 
 
-def _section(rows: Rows, solvers: list[str], sizes: list[int]) -> str:
+def _fixed_table(rows: Rows, solvers: list[str], sizes: list[int],
+                 distinct: dict[str, int]) -> str:
+    """Share of cells whose test decisions are one fixed set, per n_train and solver."""
+    if not distinct:
+        return ""
+    shown = [s for s in solvers if s != "oracle"]
+    body = []
+    for n_train in sizes:
+        cells = []
+        for s in shown:
+            keys = [r["cell_key"] for r in rows if r["solver"] == s and r["n_train"] == n_train
+                    and r["cell_key"] in distinct]
+            fixed = sum(distinct[k] == 1 for k in keys)
+            cells.append(f"{fixed}/{len(keys)}" if keys else "n/a")
+        body.append([str(n_train), *cells])
+    return ("\n### One decision for every context\n\n" + _table(["n_train", *shown], body) +
+            "\n\nCells whose decisions on the whole test split are one and the same set, "
+            "whatever the context (recomputed from the saved predictions). Such a predictor "
+            "has learned a good fixed decision, not the cost structure (as the `constant` "
+            "reference always does).\n")
+
+
+def _section(rows: Rows, solvers: list[str], sizes: list[int],
+             distinct: dict[str, int] | None = None) -> str:
     regret, paired, seed = _grid_tables(rows, solvers, sizes)
     return ("### Regret\n\n" + _table(["n_train", *solvers], regret) +
             "\n\nMean [95% CI] over replicates (data seed x instance seed) per cell. "
@@ -143,7 +166,8 @@ def _section(rows: Rows, solvers: list[str], sizes: list[int]) -> str:
             _table(["n_train", *[s for s in solvers if s != "mse"]], paired) +
             "\n\n`regret(solver) - regret(mse)` on the same data, mean [95% CI] over shared "
             "replicates; negative is better than MSE; `*` marks an interval that excludes "
-            "0.\n" + _epochs_table(rows, solvers) + "\n### The seed's metric\n\n" +
+            "0.\n" + _epochs_table(rows, solvers) +
+            _fixed_table(rows, solvers, sizes, distinct or {}) + "\n### The seed's metric\n\n" +
             _table(["n_train", *solvers], seed) + f"\n\n{SEED_TEXT}\n")
 
 
@@ -165,8 +189,9 @@ def _settings(rows: Rows) -> str:
 
 
 def e3_page(rows: Rows, out: Path, footer: str, save: Callable[..., None], plt: Any,
-            preamble: str = "") -> Path:
-    """``e3_regret.md`` and ``figures/e3_regret.png`` for a single-noise run."""
+            preamble: str = "", distinct: dict[str, int] | None = None) -> Path:
+    """``e3_regret.md`` and ``figures/e3_regret.png`` for a single-noise run; with
+    ``distinct`` (cell key -> distinct test decisions) a table of fixed-decision cells."""
     models = sorted({r["model"] for r in rows})
     solvers = solver_order({r["solver"] for r in rows})
     fig, axes = plt.subplots(1, len(models), figsize=(6 * len(models), 4.2), squeeze=False)
@@ -176,7 +201,7 @@ def e3_page(rows: Rows, out: Path, footer: str, save: Callable[..., None], plt: 
         sizes = sorted({r["n_train"] for r in rows_m})
         present = [s for s in solvers if any(r["solver"] == s for r in rows_m)]
         _draw(ax, rows_m, present, sizes, model)
-        sections.append(f"## {model}\n\n" + _section(rows_m, present, sizes))
+        sections.append(f"## {model}\n\n" + _section(rows_m, present, sizes, distinct))
     save(plt, fig, out, "e3_regret.png")
     page = out / "e3_regret.md"
     page.write_text("# E3: decision regret vs training-set size\n\n" + METRIC_TEXT + " " +

@@ -13,9 +13,10 @@ import pytest
 import torch
 
 from comparisons.tooling import bench
-from comparisons.tooling.bench import b3, harness
+from comparisons.tooling.bench import b3 as scale
+from comparisons.tooling.bench import harness
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 ENV = {**os.environ, "PYTHONWARNINGS": "ignore"}
 ROW_KEYS = {
     "B1": {"case", "seconds", "ratio_to_csg"},
@@ -64,11 +65,11 @@ def check_report(report: dict, names: list[str]) -> None:
                 assert r["total_ratio_to_dcsg"] == pytest.approx(1.0)
     if "B3" in names:
         b3 = report["benchmarks"]["B3"]
-        assert {r["case"] for r in b3["rows"]} == set(b3.B3_CASES)
+        assert {r["case"] for r in b3["rows"]} == set(scale.B3_CASES)
         measured = [r for r in b3["rows"] if r["peak_rss_mib"] is not None]
         assert measured, "no case had its peak memory measured"
         assert all(r["peak_rss_mib"] > 0 and r["extra_rss_mib"] >= 0 for r in measured)
-        assert set(b3["scaling_exponent"]) == set(b3.B3_CASES)
+        assert set(b3["scaling_exponent"]) == set(scale.B3_CASES)
         for size in b3["sizes"]:
             changes = size["dcsg_step_changes"]
             assert changes["steps"] == b3["settings"]["k"]
@@ -89,7 +90,7 @@ def check_report(report: dict, names: list[str]) -> None:
         prob = b3["probabilistic_rows"]
         assert [(r["n"], r["case"]) for r in prob] == [
             (n, case) for n, _, _ in b3["settings"]["sizes"]
-            for case in b3.B3_PROBABILISTIC_CASES]
+            for case in scale.B3_PROBABILISTIC_CASES]
         for r in prob:
             assert r["seconds"] > 0 and r["ratio_to_csg"] > 0
             assert (r["backward_seconds"] is None) == (r["case"] == "csg")
@@ -212,7 +213,7 @@ def test_dcsg_step_changes_match_a_plain_loop() -> None:
 
     f, w, _ = harness.b3_instance(40, 120, 600)
     problem = Problem(f, k=6, lam=1.0)
-    changes = b3._dcsg_step_changes(problem, w)
+    changes = scale._dcsg_step_changes(problem, w)
     incidence = f.matrix().toarray() != 0  # (n, m)
     covered = incidence.any(axis=0)
     moved_counts, target_shares = [], []
@@ -241,9 +242,9 @@ def test_b3_rounds_visit_every_size(monkeypatch: pytest.MonkeyPatch) -> None:
             return {"solve": float(problem)}
         return run
 
-    monkeypatch.setattr(bench, "_b3_case", fake_case)
+    monkeypatch.setattr(scale, "_b3_case", fake_case)
     instances = [(n, 0, 0, None, torch.zeros(n), 0.0, n) for n in (3, 7)]
-    times = b3._interleaved_sizes(instances, ("a", "b"), repeats=2)
+    times = scale._interleaved_sizes(instances, ("a", "b"), repeats=2)
     one_round = [(3, "a"), (3, "b"), (7, "a"), (7, "b")]
     assert log == one_round * 3  # the warm-up, then two rounds, each over both sizes
     assert [t["a"]["solve"] for t in times] == [3.0, 7.0]

@@ -86,12 +86,12 @@ def test_saved_predictions_reproduce_the_stored_regret(tmp_path: Path) -> None:
     from comparisons.learning.metrics import evaluate
     from comparisons.tooling.instances import load_instance
 
-    cfg = load_config(None, {"solver": ["mse", "oracle", "dcsg"], "save_predictions": True,
-                             **TINY})
+    cfg = load_config(None, {"solver": ["mse", "oracle", "constant", "dcsg"],
+                             "save_predictions": True, **TINY})
     run_sweep(cfg, tmp_path)
     with ResultStore(tmp_path / "results.sqlite") as store:
         rows = store.rows()
-    assert len(rows) == 3
+    assert len(rows) == 4
     for row in rows:
         with np.load(tmp_path / "predictions" / f"{row['cell_key']}.npz",
                      allow_pickle=False) as npz:
@@ -103,6 +103,14 @@ def test_saved_predictions_reproduce_the_stored_regret(tmp_path: Path) -> None:
                          decide_rule=row["decide"])
         assert again.regret == pytest.approx(row["regret"], rel=1e-12, abs=1e-15)
         assert again.seed_regret == pytest.approx(row["seed_regret"], rel=1e-12, abs=1e-15)
+    # The report recounts the decisions from the saved predictions.
+    from comparisons.tooling.report import write_report
+
+    write_report(tmp_path, tmp_path / "report")
+    page = (tmp_path / "report" / "e3_regret.md").read_text()
+    table = page.split("### One decision for every context")[1].split("\n\n")[1].splitlines()
+    assert table[0] == "| n_train | mse | constant | dcsg |"
+    assert table[2].split(" | ")[2] == "1/1"  # the constant reference: one fixed decision
 
 
 def test_store_roundtrip_replace_and_csv(tmp_path: Path) -> None:
