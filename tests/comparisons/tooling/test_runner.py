@@ -159,3 +159,24 @@ def test_run_sweep_resumes_and_refuses_another_config(tmp_path: Path) -> None:
     assert manifest["config"] == json.loads(json.dumps(cfg.identity()))
     with pytest.raises(ConfigError, match="different config"):
         run_sweep(load_config(None, {"solver": "mse", **TINY}), tmp_path)
+
+
+def test_a_run_over_noise_levels_gets_the_noise_page(tmp_path: Path) -> None:
+    from comparisons.tooling.report import write_report
+
+    cfg = load_config(None, {"solver": ["mse", "oracle"], "noise": [0.0, 0.5],
+                             "description": "Two noise levels.", **TINY})
+    run_sweep(cfg, tmp_path)
+    pages = write_report(tmp_path, tmp_path / "report")
+    assert [p.name for p in pages] == ["noise_study.md"]
+    text = pages[0].read_text()
+    assert "Two noise levels." in text and "| noise | mse | oracle |" in text
+    assert "| 0 |" in text and "| 0.5 |" in text
+    assert (tmp_path / "report" / "figures" / "noise_study.png").exists()
+    assert (tmp_path / "report" / "noise_study.csv").exists()
+    # A resume with another description refreshes the manifest's run settings.
+    again = load_config(None, {"solver": ["mse", "oracle"], "noise": [0.0, 0.5],
+                               "description": "Resumed.", **TINY})
+    assert run_sweep(again, tmp_path).ran == 0
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["run"]["description"] == "Resumed." and len(manifest["resumed"]) == 1
