@@ -24,11 +24,10 @@ from pathlib import Path
 from typing import Any
 
 from comparisons.learning.experiments import REFERENCES
-from comparisons.learning.metrics import DECIDE_RULES
+from comparisons.learning.metrics import check_decide
 from comparisons.learning.models import MODELS
 from comparisons.learning.scenarios import KINDS
 from solvers import available, get
-from solvers.discrete import MAX_EXACT_N
 from solvers.options import parse_options
 
 __all__ = ["CELL_KEYS", "RUN_KEYS", "Cell", "ConfigError", "SweepConfig", "load_config",
@@ -248,12 +247,10 @@ def _check_values(grid: dict[str, list[Any]]) -> None:
                               f"solver; choose from mse, {', '.join(REFERENCES)}, "
                               f"{', '.join(differentiable)}")
     for rule in grid["decide"]:
-        if rule not in DECIDE_RULES:
-            raise ConfigError(f"decide: expected one of {', '.join(DECIDE_RULES)}, "
-                              f"got {rule!r}")
-        if rule == "exact" and max(grid["n"]) > MAX_EXACT_N:
-            raise ConfigError(f"decide: 'exact' enumerates subsets and needs n <= "
-                              f"{MAX_EXACT_N}, got n = {max(grid['n'])}; use csg or greedy")
+        try:
+            check_decide(rule, max(grid["n"]))
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
     for m in grid["model"]:
         if m not in MODELS:
             raise ConfigError(f"model: expected one of {', '.join(MODELS)}, got {m!r}")

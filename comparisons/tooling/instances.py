@@ -1,5 +1,5 @@
 """One problem instance as JSON or ``.npz`` (never pickle): read for ``diffsub solve``,
-written for saved predictions (:func:`save_instance`).
+written for saved predictions (:func:`instance_dict`).
 
 Keys (JSON object or ``.npz`` arrays):
 
@@ -29,7 +29,7 @@ from relax import (
 )
 from solvers import Problem
 
-__all__ = ["InstanceError", "instance_dict", "load_instance", "save_instance"]
+__all__ = ["InstanceError", "instance_dict", "load_instance"]
 
 _FUNCTIONS = {"coverage": ("incidence", True), "probabilistic": ("probs", True),
               "facility": ("similarity", False), "tabular": ("values", False)}
@@ -148,13 +148,3 @@ def instance_dict(problem: Problem, w: torch.Tensor | np.ndarray) -> dict[str, A
     out.update(k=int(problem.k), lam=float(problem.lam),
                w=np.asarray(torch.as_tensor(w, dtype=torch.float64)).tolist())
     return out
-
-
-def save_instance(path: str | Path, problem: Problem, w: torch.Tensor | np.ndarray) -> Path:
-    """Write ``(problem, w)`` as a JSON instance file (``diffsub solve`` reads it)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(instance_dict(problem, w)))
-    tmp.replace(path)
-    return path

@@ -60,38 +60,42 @@ def _label(solver: str) -> str:
 _REF_STYLE = {"oracle": ("k", "--"), "constant": ("0.5", ":"), "mse-scaled": ("C7", "-.")}
 
 
-def _grid_tables(rows: Rows, solvers: list[str], sizes: list[int]
+def _grid_tables(rows: Rows, solvers: list[str], key: str, values: list[Any]
                  ) -> tuple[list[list[str]], list[list[str]], list[list[str]]]:
-    """Per n_train: regret intervals, paired differences to mse, the seed's metric."""
+    """Per value of axis ``key``: regret intervals, paired differences to mse, the seed's
+    metric (rows of the Markdown tables, labelled by the value)."""
     regret, paired, seed = [], [], []
-    by_size = group_rows(rows, "n_train")
-    for n_train in sizes:
-        group = by_size.get((n_train,), [])
+    by_value = group_rows(rows, key)
+    for value in values:
+        group = by_value.get((value,), [])
         per = group_rows(group, "solver")
-        regret.append([str(n_train)] + [
+        label = str(value) if isinstance(value, int) else f"{value:g}"
+        regret.append([label] + [
             mean_interval(r["regret"] for r in per.get((s,), [])).format() for s in solvers])
-        seed.append([str(n_train)] + [
+        seed.append([label] + [
             mean_interval(r["seed_regret"] for r in per.get((s,), [])).format()
             for s in solvers])
-        paired.append([str(n_train)] + [
+        paired.append([label] + [
             paired_difference(group, s).format(mark=True) for s in solvers if s != "mse"])
     return regret, paired, seed
 
 
-def _draw(ax: Any, rows: Rows, solvers: list[str], sizes: list[int], title: str) -> None:
+def _draw(ax: Any, rows: Rows, solvers: list[str], key: str, values: list[Any], title: str,
+          xlabel: str, log: bool) -> None:
+    """Mean regret and its 95% CI band against axis ``key``, one line per solver."""
     for s in solvers:
         stats = [mean_interval(r["regret"] for r in rows
-                               if r["solver"] == s and r["n_train"] == n) for n in sizes]
-        mean = np.array([i.mean for i in stats])
-        low = np.array([i.low for i in stats])
-        high = np.array([i.high for i in stats])
+                               if r["solver"] == s and r[key] == v) for v in values]
         color, style = _REF_STYLE.get(s, (None, "-"))
-        line, = ax.plot(sizes, mean, marker="o" if s not in REFERENCES else None,
-                        linestyle=style, color=color, label=_label(s))
-        ax.fill_between(sizes, low, high, alpha=0.12, color=line.get_color())
+        line, = ax.plot(values, [i.mean for i in stats],
+                        marker="o" if s not in REFERENCES else None, linestyle=style,
+                        color=color, label=_label(s))
+        ax.fill_between(values, [i.low for i in stats], [i.high for i in stats], alpha=0.12,
+                        color=line.get_color())
     ax.axhline(0, color="k", lw=0.5)
-    ax.set_xscale("log")
-    ax.set_xlabel("training samples")
+    if log:
+        ax.set_xscale("log")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("test regret (95% CI)")
     ax.set_title(title)
     ax.grid(alpha=0.3)
@@ -158,7 +162,7 @@ def _fixed_table(rows: Rows, solvers: list[str], sizes: list[int],
 
 def _section(rows: Rows, solvers: list[str], sizes: list[int],
              distinct: dict[str, int] | None = None) -> str:
-    regret, paired, seed = _grid_tables(rows, solvers, sizes)
+    regret, paired, seed = _grid_tables(rows, solvers, "n_train", sizes)
     return ("### Regret\n\n" + _table(["n_train", *solvers], regret) +
             "\n\nMean [95% CI] over replicates (data seed x instance seed) per cell. "
             f"Replicates: {_coverage_text(rows, solvers, sizes)}.\n\n"
@@ -200,7 +204,7 @@ def e3_page(rows: Rows, out: Path, footer: str, save: Callable[..., None], plt: 
         rows_m = [r for r in rows if r["model"] == model]
         sizes = sorted({r["n_train"] for r in rows_m})
         present = [s for s in solvers if any(r["solver"] == s for r in rows_m)]
-        _draw(ax, rows_m, present, sizes, model)
+        _draw(ax, rows_m, present, "n_train", sizes, model, "training samples", log=True)
         sections.append(f"## {model}\n\n" + _section(rows_m, present, sizes, distinct))
     save(plt, fig, out, "e3_regret.png")
     page = out / "e3_regret.md"
@@ -221,27 +225,9 @@ def noise_page(rows: Rows, out: Path, footer: str, save: Callable[..., None], pl
     sections = []
     for ax, n_train in zip(axes[0], sizes, strict=True):
         group = [r for r in rows if r["n_train"] == n_train]
-        body, paired = [], []
-        for noise in noises:
-            at = [r for r in group if r["noise"] == noise]
-            body.append([f"{noise:g}"] + [mean_interval(
-                r["regret"] for r in at if r["solver"] == s).format() for s in solvers])
-            paired.append([f"{noise:g}"] + [paired_difference(at, s).format(mark=True)
-                                            for s in solvers if s != "mse"])
-        for s in solvers:
-            stats = [mean_interval(r["regret"] for r in group
-                                   if r["solver"] == s and r["noise"] == v) for v in noises]
-            color, style = _REF_STYLE.get(s, (None, "-"))
-            line, = ax.plot(noises, [i.mean for i in stats], linestyle=style, color=color,
-                            marker="o" if s not in REFERENCES else None, label=_label(s))
-            ax.fill_between(noises, [i.low for i in stats], [i.high for i in stats],
-                            alpha=0.12, color=line.get_color())
-        ax.axhline(0, color="k", lw=0.5)
-        ax.set_xlabel("training noise (half-width of the multiplicative noise)")
-        ax.set_ylabel("test regret (95% CI)")
-        ax.set_title(f"n_train = {n_train}")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, ncol=2)
+        body, paired, _ = _grid_tables(group, solvers, "noise", noises)
+        _draw(ax, group, solvers, "noise", noises, f"n_train = {n_train}",
+              "training noise (half-width of the multiplicative noise)", log=False)
         sections.append(f"## n_train = {n_train}\n\n### Regret\n\n" +
                         _table(["noise", *solvers], body) +
                         "\n\n### Paired difference to two-stage MSE\n\n" +

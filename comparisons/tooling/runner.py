@@ -106,9 +106,7 @@ def _write_predictions(run_dir: Path, row: dict[str, Any]) -> None:
     path = run_dir / "instances" / name
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(instance))
-        os.replace(tmp, path)
+        _write_json_atomic(path, instance)
     folder = run_dir / "predictions"
     folder.mkdir(exist_ok=True)
     tmp = folder / f"{row['cell_key']}.tmp.npz"
