@@ -14,6 +14,7 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
+from relax.base import NotSupportedError
 from solvers.options import NoOptions, make_generator, parse_options
 from solvers.problem import Problem
 
@@ -39,7 +40,10 @@ class Solver(nn.Module):
     """Base class: validates ``w``, dispatches to ``_solve``, casts back to ``w``'s dtype.
 
     Subclasses set ``name``, ``description``, ``differentiable`` and ``Options`` (a frozen
-    dataclass), and implement ``_solve(w)`` on validated costs. Half-precision costs are
+    dataclass), and implement ``_solve(w)`` on validated costs. ``supports_groups``
+    declares that the solver honours a partition matroid (:class:`~solvers.Problem`'s
+    ``groups``); any other solver refuses such a problem at construction, so it never
+    returns a decision that ignores the constraint. Half-precision costs are
     solved in float32: greedy comparisons and softmaxes need the mantissa.
     """
 
@@ -47,11 +51,16 @@ class Solver(nn.Module):
     description: ClassVar[str] = ""
     differentiable: ClassVar[bool] = False
     Options: ClassVar[type] = NoOptions
+    supports_groups: ClassVar[bool] = False
 
     def __init__(self, problem: Problem, **options: Any) -> None:
         super().__init__()
         if not isinstance(problem, Problem):
             raise TypeError(f"problem: expected a solvers.Problem, got {type(problem).__name__}")
+        if problem.has_groups and not self.supports_groups:
+            raise NotSupportedError(
+                f"{self.name or type(self).__name__}: does not support the partition-matroid "
+                f"constraint (Problem groups); solvers that do: see solvers.available()")
         self.problem = problem
         self.options = parse_options(self.Options, options, self.name or type(self).__name__)
         self._generators: dict[str, torch.Generator] = {}

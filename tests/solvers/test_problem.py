@@ -247,3 +247,77 @@ def test_is_feasible(small_f):
     x = torch.tensor([[1.0, 1.0, 0.0], [1.0, 1.0, 1.0], [0.5, 0.5, 0.5], [1.1, 0.0, 0.0],
                       [-0.1, 0.0, 0.0], [1.0, 1.0, 5e-7]])
     assert p.is_feasible(x).tolist() == [True, False, True, False, False, True]
+
+
+# ------------------------------------------------------------------ partition matroid
+class TestGroups:
+    """``groups``/``capacity``: validation, feasibility against a plain loop, budget."""
+
+    @pytest.fixture
+    def f6(self) -> relax.WeightedCoverage:
+        return relax.WeightedCoverage([[0], [1], [2], [0, 3], [4], [5]])
+
+    def test_defaults_and_repr(self, f6):
+        p = Problem(f6, groups=[0, 0, 1, 1, 2, 2])
+        assert p.has_groups and p.num_groups == 3 and p.k == 3 and p.budget == 3
+        assert p.capacity.tolist() == [1, 1, 1] and p.groups.dtype == torch.int64
+        assert "groups=3" in repr(p) and "capacity=1" in repr(p)
+        q = Problem(f6, k=2, groups=np.array([0, 0, 1, 1, 2, 2]), capacity=[2, 0, 1])
+        assert q.k == 2 and q.budget == 2 and "capacity=[2, 0, 1]" in repr(q)
+        assert Problem(f6, k=9, groups=[0, 0, 0, 0, 1, 1], capacity=[2, 5]).budget == 4
+        assert not Problem(f6, k=2).has_groups and Problem(f6, k=2).num_groups == 0
+
+    @pytest.mark.parametrize("groups, capacity, error, words", [
+        ([0, 0, 1], 1, ValueError, "groups: expected one group id per element"),
+        ([0, 0, 2, 2, 3, 3], 1, ValueError, "no element in group(s) [1]"),
+        ([0, -1, 1, 1, 2, 2], 1, ValueError, "groups: expected ids 0..G-1"),
+        ([0.0, 0, 1, 1, 2, 2], 1, TypeError, "groups: expected an int array"),
+        ([True, False] * 3, 1, TypeError, "groups:"),
+        ([[0, 1, 2], [0, 1, 2]], 1, ValueError, "groups:"),
+        ([0, 0, 1, 1, 2, 2], -1, ValueError, "capacity: must be >= 0"),
+        ([0, 0, 1, 1, 2, 2], [1, 1], ValueError, "capacity: expected one capacity per group"),
+        ([0, 0, 1, 1, 2, 2], 1.5, TypeError, "capacity:"),
+        ([0, 0, 1, 1, 2, 2], [1.0, 1.0, 1.0], TypeError, "capacity:"),
+        ([0, 0, 1, 1, 2, 2], True, TypeError, "capacity:"),
+    ])
+    def test_bad_partition_names_the_argument(self, f6, groups, capacity, error, words):
+        with pytest.raises(error, match=None) as info:
+            Problem(f6, k=2, groups=groups, capacity=capacity)
+        assert words in str(info.value)
+
+    def test_k_none_needs_groups(self, f6):
+        with pytest.raises(TypeError, match="k: expected an int"):
+            Problem(f6)
+
+    def test_feasibility_matches_a_plain_loop(self, f6, rng):
+        groups = np.array([0, 0, 1, 1, 1, 2])
+        caps = np.array([1, 2, 1])
+        p = Problem(f6, k=3, groups=groups, capacity=caps)
+        x = torch.from_numpy(rng.integers(0, 2, (64, 6)).astype(np.float64))
+        x[:8] = x[:8] * 0.5  # fractional points too
+        expected = []
+        for row in x.numpy():
+            ok = row.sum() <= 3 + 1e-6
+            for r in range(3):
+                ok &= row[groups == r].sum() <= caps[r] + 1e-6
+            expected.append(bool(ok))
+        assert p.is_feasible(x).tolist() == expected
+        assert p.is_feasible(x.reshape(8, 8, 6)).shape == (8, 8)
+
+    def test_room_and_group_sums(self, f6):
+        p = Problem(f6, groups=[0, 0, 1, 1, 2, 2], capacity=[1, 2, 1])
+        x = torch.tensor([[1.0, 0, 0.5, 0, 0, 0]])
+        assert p.group_sums(x).tolist() == [[1.0, 0.5, 0.0]]
+        assert p.room(x).tolist() == [[0.0, 0.0, 1.5, 1.5, 1.0, 1.0]]
+        assert torch.isinf(Problem(f6, k=2).room(x)).all()
+
+    def test_solvers_without_support_refuse_groups(self, f6):
+        from relax.base import NotSupportedError
+        from solvers.base import Solver
+
+        class Plain(Solver):
+            name = "plain"
+
+        with pytest.raises(NotSupportedError, match="plain: does not support the partition"):
+            Plain(Problem(f6, groups=[0, 0, 1, 1, 2, 2]))
+        Plain(Problem(f6, k=2))  # no groups: fine
