@@ -63,12 +63,15 @@ class Tuning:
         "below this many incidences the compiled D-CSG kernels take at most "
         "fused_small_rows rows")
     fused_small_rows: int = _cutoff(
-        8, "B5 fused-rows", "the largest batch sent to the compiled kernels on small functions")
-    fused_min_rows: int = _cutoff(
-        32, "B5 fused-rows",
-        "on larger functions the compiled kernels take max(this, nnz // fused_nnz_per_row) rows")
-    fused_nnz_per_row: int = _cutoff(
-        1000, "B5 fused-rows", "see fused_min_rows")
+        16, "B5 fused-rows", "the largest batch sent to the compiled kernels on small functions")
+    fused_few_rows: int = _cutoff(
+        8, "B5 fused-rows", "on larger functions the compiled kernels take up to this many rows")
+    fused_dense_incidences: int = _cutoff(
+        50, "B5 fused-rows",
+        "a function with at least this many incidences per element is dense: the compiled "
+        "kernels also take its batches of fused_dense_min_rows rows or more")
+    fused_dense_min_rows: int = _cutoff(
+        128, "B5 fused-rows", "see fused_dense_incidences")
     bag_columns: int = _cutoff(
         16, "B5 bag-columns",
         "sparse products of at least this many columns on CPU go through embedding_bag, "

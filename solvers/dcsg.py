@@ -81,7 +81,7 @@ class DifferentiableCSG(Solver):
         seed: an int seed or a ``torch.Generator`` for the noise.
         fused: the compiled kernels of :mod:`solvers.dcsg_fused` (weighted coverage on
             CPU, row by row: only what each step changes is touched). ``None`` (default)
-            uses them where they apply and the batch is small (:func:`fused_max_rows`),
+            uses them where they apply and the batch is small (:func:`fused_planned`),
             ``False`` never (the torch path), ``True`` requires them (``ValueError`` where
             they do not apply).
     """
@@ -160,7 +160,7 @@ class DifferentiableCSG(Solver):
         if why is not None and wanted:
             raise ValueError(f"fused: the compiled D-CSG kernels do not apply here: {why}")
         if why is None and wanted is None:
-            return w[..., 0].numel() <= fused_max_rows(self.problem.f)
+            return fused_planned(self.problem.f, w[..., 0].numel())
         return why is None
 
     def _noise(self, w: torch.Tensor) -> list[torch.Tensor]:
@@ -376,18 +376,23 @@ class _DCSGFunction(torch.autograd.Function):
         return gw, None, None, None, None, None
 
 
-def fused_max_rows(f: Any) -> int:
-    """The largest batch that ``fused=None`` sends to the compiled kernels.
+def fused_planned(f: Any, rows: int) -> bool:
+    """Whether ``fused=None`` sends a batch of ``rows`` rows to the compiled kernels.
 
-    They run row by row at a fixed cost per row, while the torch path's per-step overhead
-    is shared by the rows of a batch: up to ``f.tuning.fused_small_rows`` rows on
-    functions under ``fused_small_nnz`` incidences, else ``max(fused_min_rows,
-    nnz // fused_nnz_per_row)`` (:mod:`relax.tuning`; bench case B5 fused-rows).
+    They run row by row at a cost per row that grows with ``n`` (each step's softmax),
+    while the torch path shares its per-step overhead among the rows and costs per row
+    what the incidences cost. So the kernels take small batches, up to
+    ``f.tuning.fused_small_rows`` rows under ``fused_small_nnz`` incidences and up to
+    ``fused_few_rows`` above; and on dense functions (at least ``fused_dense_incidences``
+    incidences per element) large batches from ``fused_dense_min_rows`` rows, where the
+    torch path's per-row cost grows with the batch (:mod:`relax.tuning`; bench case B5
+    fused-rows).
     """
     tuning, nnz = f.tuning, getattr(f, "nnz", 0)
     if nnz < tuning.fused_small_nnz:
-        return tuning.fused_small_rows
-    return max(tuning.fused_min_rows, nnz // tuning.fused_nnz_per_row)
+        return rows <= tuning.fused_small_rows
+    dense = nnz >= tuning.fused_dense_incidences * f.n
+    return rows <= tuning.fused_few_rows or (dense and rows >= tuning.fused_dense_min_rows)
 
 
 def fused_obstacle(problem: Problem, w: torch.Tensor) -> str | None:

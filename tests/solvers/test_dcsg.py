@@ -14,7 +14,7 @@ from dcsg_checks import _check_fused_against_unroll, _dcsg_problem, _instance
 import relax
 from relax import MonteCarlo, ProbabilisticCoverage, TabularFunction, WeightedCoverage
 from solvers import Problem, dcsg_fused, make
-from solvers.dcsg import fused_max_rows, fused_obstacle, gumbel_noise, unroll
+from solvers.dcsg import fused_obstacle, fused_planned, gumbel_noise, unroll
 
 # numba is a required dependency; these skips only fire where it fails to import
 # (an unsupported platform), where D-CSG runs its torch path and there is nothing to test.
@@ -367,7 +367,8 @@ def test_without_numba_the_torch_path_runs(monkeypatch):
 def test_auto_routing_sends_large_batches_to_the_torch_path():
     rng = np.random.default_rng(61)
     problem, W = _instance(rng, 6, 14, 0.35, 3, batch=(1,))
-    limit = fused_max_rows(problem.f)
+    limit = problem.f.tuning.fused_small_rows  # a small function (under fused_small_nnz)
+    assert fused_planned(problem.f, limit) and not fused_planned(problem.f, limit + 1)
     big = W.expand(limit + 1, 6).clone().requires_grad_()
     small = W.expand(limit, 6).clone().requires_grad_()
     solver = make("dcsg", problem, noise=False)
@@ -375,3 +376,18 @@ def test_auto_routing_sends_large_batches_to_the_torch_path():
     forced = make("dcsg", problem, noise=False, fused=True)
     assert forced.plan(big) == "fused"
     torch.testing.assert_close(solver(big), forced(big), rtol=1e-12, atol=1e-12)
+
+
+def test_fused_plan_follows_the_tuning_table():
+    """Small functions: few rows; larger: few rows, or many rows when dense."""
+    import dataclasses
+
+    from relax import WeightedCoverage
+
+    f = WeightedCoverage([[0, 1, 2]] * 4)
+    f.tuning = dataclasses.replace(f.tuning, fused_small_nnz=0, fused_few_rows=2,
+                                   fused_dense_incidences=3, fused_dense_min_rows=10)
+    assert [fused_planned(f, r) for r in (1, 2, 3, 9, 10, 50)] == [
+        True, True, False, False, True, True]
+    f.tuning = dataclasses.replace(f.tuning, fused_dense_incidences=4)  # 3 per element
+    assert [fused_planned(f, r) for r in (2, 3, 10, 50)] == [True, False, False, False]
