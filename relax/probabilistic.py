@@ -62,11 +62,15 @@ class ProbabilisticCoverage(_TargetProducts):
     def _plan(self, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device
               ) -> KernelPlan:
         """The trees' plan, with ``gains_vjp`` row by row through sparse products for one
-        row, or while rows x ``tuning.row_product_entries`` <= nnz (float32/64 on CPU or
-        CUDA): each row's products then cost less than the trees' padded batch."""
+        row, while rows x ``tuning.row_product_entries`` <= nnz, or from
+        ``tuning.row_product_min_nnz`` incidences on (float32/64 on CPU or CUDA): each
+        row's products then cost less than the trees' padded batch, whose working set
+        outgrows the caches on large functions."""
         plan = super()._plan(shape, dtype, device)
         rows = math.prod(shape[:-1])
-        if ((rows == 1 or 0 < rows * self.tuning.row_product_entries <= self.nnz)
+        tuning = self.tuning
+        if ((rows == 1 or 0 < rows * tuning.row_product_entries <= self.nnz
+             or self.nnz >= tuning.row_product_min_nnz)
                 and dtype in (torch.float32, torch.float64)
                 and device.type in ("cpu", "cuda")):
             plan = dataclasses.replace(plan, gains_vjp="row-products")

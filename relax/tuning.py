@@ -57,13 +57,17 @@ class Tuning:
     row_product_entries: int = _cutoff(
         900, "B5 row-products",
         "probabilistic coverage gains_vjp goes row by row through sparse products for one "
-        "row, or while rows x this <= nnz; the leave-one-out trees otherwise")
+        "row, or while rows x this <= nnz (or from row_product_min_nnz incidences); the "
+        "leave-one-out trees otherwise")
+    row_product_min_nnz: int = _cutoff(
+        30_000, "B5 row-products",
+        "from this many incidences probabilistic coverage goes row by row at any batch")
     fused_small_nnz: int = _cutoff(
         10_000, "B5 fused-rows",
         "below this many incidences the compiled D-CSG kernels take at most "
         "fused_small_rows rows")
     fused_small_rows: int = _cutoff(
-        16, "B5 fused-rows", "the largest batch sent to the compiled kernels on small functions")
+        8, "B5 fused-rows", "the largest batch sent to the compiled kernels on small functions")
     fused_few_rows: int = _cutoff(
         8, "B5 fused-rows", "on larger functions the compiled kernels take up to this many rows")
     fused_dense_incidences: int = _cutoff(

@@ -65,6 +65,12 @@ def test_probabilistic_plan_takes_row_products_while_they_pay() -> None:
     assert f.plan((1, f.n), torch.float16, CPU).gains_vjp == "trees"  # float32/64 only
     padded = f.plan((1, f.n), torch.float32, CPU)
     assert padded.block_rows is not None and padded.block_rows >= 1
+    # From row_product_min_nnz incidences on, any batch goes row by row.
+    assert f.nnz < TUNING.row_product_min_nnz
+    f.tuning = dataclasses.replace(f.tuning, row_product_min_nnz=f.nnz)
+    assert f.plan((10 * limit, f.n), torch.float32, CPU).gains_vjp == "row-products"
+    f.tuning = dataclasses.replace(f.tuning, row_product_min_nnz=f.nnz + 1)
+    assert f.plan((10 * limit, f.n), torch.float32, CPU).gains_vjp == "trees"
 
 
 def test_functions_with_one_kernel_plan_the_default() -> None:

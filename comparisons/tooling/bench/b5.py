@@ -116,17 +116,20 @@ CHOICES: dict[str, Choice] = {
                              ][: 2 if tiny else None]),
     "row-products": Choice(
         field="row_product_entries", kernels=("row-products", "trees"),
-        force=lambda f, k: _tuned(f, row_product_entries=1 if k == "row-products" else _HUGE),
+        force=lambda f, k: _tuned(f, row_product_entries=1, row_product_min_nnz=0)
+        if k == "row-products" else _tuned(f, row_product_entries=_HUGE,
+                                           row_product_min_nnz=_HUGE),
         planned=lambda s: _plan(s).gains_vjp, solver="dcsg", backward=True,
         kind="probabilistic",
         points=lambda tiny: [(100, 1000, 2000, 2), (100, 1000, 2000, 7), (100, 1000, 9000, 8),
-                             (100, 1000, 9000, 32), (300, 3000, 60_000, 64),
+                             (100, 1000, 9000, 32), (200, 2000, 20_000, 64),
+                             (200, 2000, 30_000, 128), (300, 3000, 60_000, 64),
                              (300, 3000, 60_000, 128)][: 2 if tiny else None]),
     "fused-rows": Choice(
         field="fused_small_rows", kernels=("fused", "torch"),
         force=lambda f, k: f, planned=lambda s: "fused" if _fused_planned(s) else "torch",
         solver="dcsg", backward=True, option="fused",
-        points=lambda tiny: [(15, 60, 412, 16), (15, 60, 412, 32), (1000, 10_000, 10_000, 8),
+        points=lambda tiny: [(15, 60, 412, 8), (15, 60, 412, 16), (1000, 10_000, 10_000, 8),
                              (1000, 10_000, 10_000, 32), (1000, 10_000, 100_000, 8),
                              (1000, 10_000, 100_000, 64), (1000, 10_000, 100_000, 256)
                              ][: 2 if tiny else None]),
