@@ -3,9 +3,10 @@ against apricot's ``MaxCoverageSelection`` (its ``naive`` and ``lazy`` optimizer
 as published, when apricot-select is importable (``pip install 'diffsub[bench]'``).
 
 apricot compiles its numba kernels inside every ``fit`` (``cache=False``), so a fit as
-published includes its compilation. Its compile cost per fit is measured as the time of a
-fit on a tiny matrix in the same interleaved rounds, and its selection time is estimated
-by subtraction; the target is set on that estimate.
+published includes its compilation. Each round times a fit on a tiny matrix (its compile
+cost) right before the fit on the instance, and apricot's selection time is estimated as
+the median over the rounds of the difference of the pair; the target is set on that
+estimate.
 """
 
 from __future__ import annotations
@@ -91,26 +92,30 @@ def _greedy(peer: Peer) -> Run:
     return timed(run)
 
 
-def _apricot(optimizer: str, tiny: bool = False) -> Callable[[Peer], Run]:
-    """One ``MaxCoverageSelection(k, optimizer).fit(X)`` as published: on the instance's
-    matrix, or (``tiny``) on the tiny one, whose time is the fit's compile cost."""
+def _apricot(optimizer: str) -> Callable[[Peer], Run]:
+    """One round: ``MaxCoverageSelection(k, optimizer).fit`` as published on the tiny
+    matrix (its compile cost), then on the instance's matrix; phases ``compile``,
+    ``published`` and their difference ``net``, so the median of ``net`` is a median of
+    paired differences (the pair shares the round's machine load)."""
     def make(peer: Peer) -> Run:
         from apricot import MaxCoverageSelection
 
-        X, k = (peer.tiny, TINY_FIT[3]) if tiny else (peer.X, peer.k)
-
-        def run() -> None:
-            selector = MaxCoverageSelection(k, optimizer=optimizer).fit(X)
-            if not tiny:
-                peer.picks[optimizer] = {int(i) for i in selector.ranking}
-        return timed(run)
+        def run() -> dict[str, float]:
+            start = clock()
+            MaxCoverageSelection(TINY_FIT[3], optimizer=optimizer).fit(peer.tiny)
+            middle = clock()
+            selector = MaxCoverageSelection(peer.k, optimizer=optimizer).fit(peer.X)
+            end = clock()
+            peer.picks[optimizer] = {int(i) for i in selector.ranking}
+            return {"compile": middle - start, "published": end - middle,
+                    "net": (end - middle) - (middle - start)}
+        return run
     return make
 
 
 CASES = {
     "greedy (ours)": Case(_greedy),
     **{f"apricot {o}": Case(_apricot(o)) for o in OPTIMIZERS},
-    **{f"apricot {o} on the tiny matrix": Case(_apricot(o, tiny=True)) for o in OPTIMIZERS},
 }
 
 
@@ -149,9 +154,9 @@ def _session() -> Iterator[dict[str, Any]]:
 def _row(m: Measured) -> dict[str, Any]:
     peer: Peer = m.instance.value
     ours = m.seconds("greedy (ours)")
-    published = {o: m.seconds(f"apricot {o}") for o in OPTIMIZERS}
-    compile_ = {o: m.seconds(f"apricot {o} on the tiny matrix") for o in OPTIMIZERS}
-    net = {o: published[o] - compile_[o] for o in OPTIMIZERS}
+    published = {o: m.phase(f"apricot {o}", "published") for o in OPTIMIZERS}
+    compile_ = {o: m.phase(f"apricot {o}", "compile") for o in OPTIMIZERS}
+    net = {o: m.phase(f"apricot {o}", "net") for o in OPTIMIZERS}
     fastest, fastest_published = min(net.values()), min(published.values())
     mask = {name: _mask(peer.f.n, s) for name, s in peer.picks.items()}
     return {
@@ -218,11 +223,12 @@ B4 = Benchmark(
         "apricot is called as published: every fit compiles its numba kernels (cache=False). "
         "apricot_*_seconds_as_published is the time of one fit as a user pays it; "
         "apricot_*_compile_seconds, its compile cost per fit, is the time of a fit on a tiny "
-        "matrix (settings: compile_fit) in the same interleaved rounds; apricot_naive_seconds "
-        "and apricot_lazy_seconds are the selection time net of compilation, an estimate by "
-        "subtraction (as published minus compile cost: it carries the noise of both, and no "
-        "speedup is given where it is not positive), which speedup_vs_fastest_apricot and "
-        "the target use. jit_warmup_seconds: the first tiny fits (naive, then lazy), before "
+        "matrix (settings: compile_fit) timed right before each fit on the instance; "
+        "apricot_naive_seconds and apricot_lazy_seconds are the selection time net of "
+        "compilation, the median over the rounds of the paired differences (fit minus tiny "
+        "fit; no speedup is given where it is not positive), which speedup_vs_fastest_apricot "
+        "and the target use. Medians are per column, so net need not equal as published "
+        "minus compile. jit_warmup_seconds: the first tiny fits (naive, then lazy), before "
         "the rounds. numba runs one thread, as torch does.",
         _ties_note,
     ),
