@@ -3,7 +3,7 @@
 For costs ``w`` (one row of a batch) the layer returns the unique maximizer of
 
     maximize   R(x) - lam * w.x - gamma * ||x||^2
-    subject to 0 <= x <= 1,   sum(x) <= k,
+    subject to 0 <= x <= 1,   sum(x) <= k,   A x <= c   (with groups),
 
 where ``R`` is a concave relaxation of ``f`` that is exact at 0/1 points:
 
@@ -11,6 +11,11 @@ where ``R`` is a concave relaxation of ``f`` that is exact at 0/1 points:
   facility location: the assignment LP);
 * ``concave``: ``R = f.concave_relaxation``, smooth (probabilistic coverage:
   ``sum_u a_u (1 - exp(sum_i x_i log(1 - p_iu)))``, an exponential-cone program).
+
+With a partition matroid (:class:`~solvers.problem.Problem`'s ``groups``), ``A`` is the
+constant 0/1 group-membership matrix ``(G, n)`` and ``c`` the constant capacities: the
+constraint ``sum_{j in r} x_j <= c_r`` is linear in ``x`` with no parameter, so the
+program stays DPP (``w`` remains its only parameter).
 
 The map ``w -> x*(w)`` is differentiated implicitly through the cone program's optimality
 conditions (diffcp, Agrawal et al. 2019): ``x.backward()`` costs one sparse least-squares
@@ -20,11 +25,12 @@ quadratic term makes ``x*`` unique and piecewise affine in ``w`` (Wilder, Dilkin
 
 Every row is solved and checked on its own. A row whose solver status is anything but
 solved (infeasible, inaccurate, iteration limit, an exception inside the solver or diffcp),
-whose answer is not finite, or whose answer violates ``0 <= x <= 1, sum(x) <= k`` by more than
-``feas_tol`` makes the call raise :class:`~solvers.base.SolverError` naming the rows and the
-status; so does a failed or non-finite backward pass. Answers within ``feas_tol`` are
-projected onto the feasible set (clamp, then scale down if ``sum > k``) with an identity
-gradient, so the output is feasible to rounding.
+whose answer is not finite, or whose answer violates ``0 <= x <= 1, sum(x) <= k`` (or a
+group's capacity) by more than ``feas_tol`` makes the call raise
+:class:`~solvers.base.SolverError` naming the rows and the status; so does a failed or
+non-finite backward pass. Answers within ``feas_tol`` are projected into the feasible set
+(clamp, scale each group with ``sum > c_r`` down to ``c_r``, then the row if ``sum > k``)
+with an identity gradient, so the output is feasible to rounding.
 
 Solver choice (the ``solver`` option): CLARABEL (default) is the fastest of the cone
 solvers cvxpylayers can call here and stops within about ``1e-5``-``1e-4`` of the
@@ -311,15 +317,24 @@ def _interface_class() -> type:
 
 # ------------------------------------------------------------------ output projection
 class _ProjectFeasible(torch.autograd.Function):
-    """Forward: clamp into ``[0, 1]``, scale rows with ``sum > k`` down to ``k``.
+    """Forward: clamp into ``[0, 1]``, scale groups with ``sum > c_r`` down to ``c_r``, then
+    rows with ``sum > k`` down to ``k``.
 
     Backward: identity. Applied only to answers already within ``feas_tol`` of feasible,
-    so it removes solver round-off without changing the layer's derivative.
+    so it removes solver round-off without changing the layer's derivative. Every step only
+    shrinks coordinates, so a later step keeps the earlier bounds.
     """
 
     @staticmethod
-    def forward(x: torch.Tensor, k: float) -> torch.Tensor:
+    def forward(x: torch.Tensor, k: float, groups: torch.Tensor | None,
+                capacity: torch.Tensor | None) -> torch.Tensor:
         y = x.clamp(0.0, 1.0)
+        if groups is not None and capacity is not None:
+            sums = y.new_zeros((*y.shape[:-1], capacity.shape[0])).index_add(-1, groups, y)
+            caps = capacity.to(y.dtype)
+            over = sums > caps
+            scale = torch.where(over, caps / torch.where(over, sums, 1.0), 1.0)
+            y = y * scale.index_select(-1, groups)
         total = y.sum(-1, keepdim=True)
         over = total > k
         scale = torch.where(over, k / torch.where(over, total, 1.0), 1.0)
@@ -330,13 +345,14 @@ class _ProjectFeasible(torch.autograd.Function):
         pass
 
     @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
-        return grad, None
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor, None, None, None]:
+        return grad, None, None, None
 
 
 # ---------------------------------------------------------------------------- solvers
 class ConvexRelaxationSolver(Solver):
-    """``argmax_x R(x) - lam w.x - gamma ||x||^2`` over ``{0 <= x <= 1, sum(x) <= k}``.
+    """``argmax_x R(x) - lam w.x - gamma ||x||^2`` over ``{0 <= x <= 1, sum(x) <= k}``,
+    intersected with the group capacities ``A x <= c`` when the problem has groups.
 
     A ``cvxpylayers.torch.CvxpyLayer`` over the program (``w`` a DPP parameter), built once
     on first call; a ``(..., n)`` batch is solved as one ``(B, n)`` layer call. The layer
@@ -350,6 +366,7 @@ class ConvexRelaxationSolver(Solver):
 
     relaxation: ClassVar[str] = ""
     differentiable = True
+    supports_groups = True
     Options = ConvexOptions
 
     def __init__(self, problem: Problem, **options: Any) -> None:
@@ -379,10 +396,27 @@ class ConvexRelaxationSolver(Solver):
     def _layer(self) -> Any:
         layer = self._cache.get("layer")
         if layer is None:
-            layer = self._cache["layer"] = self._build()
+            self._cache["program"], layer = self._build()
+            self._cache["layer"] = layer
         return layer
 
-    def _build(self) -> Any:
+    @property
+    def program(self) -> Any:
+        """The layer's ``cvxpy.Problem`` (parameter ``cost`` = ``lam * w``), built on first use."""
+        self._layer()
+        return self._cache["program"]
+
+    def group_matrix(self) -> sp.csr_matrix:
+        """The constant 0/1 membership matrix ``A`` ``(G, n)``: ``A[r, j] = 1`` iff element
+        ``j`` is in group ``r`` (the problem must have groups)."""
+        groups = self.problem.groups
+        if groups is None:
+            raise ValueError(f"{self.name}: the problem has no groups")
+        n = self.problem.n
+        return sp.csr_matrix((np.ones(n), (groups.numpy(), np.arange(n))),
+                             shape=(self.problem.num_groups, n))
+
+    def _build(self) -> tuple[Any, Any]:
         import cvxpy as cp
         from cvxpylayers.torch import CvxpyLayer
 
@@ -393,13 +427,17 @@ class ConvexRelaxationSolver(Solver):
         objective = value - cost @ x
         if gamma > 0:
             objective = objective - gamma * cp.sum_squares(x)
-        program = cp.Problem(cp.Maximize(objective),
-                             [x >= 0, x <= 1, cp.sum(x) <= k, *constraints])
+        feasible = [x >= 0, x <= 1, cp.sum(x) <= k]
+        if self.problem.capacity is not None:
+            # Constants only (no parameter): the partition matroid keeps the program DPP.
+            capacity = self.problem.capacity.numpy().astype(np.float64)
+            feasible.append(self.group_matrix() @ x <= capacity)
+        program = cp.Problem(cp.Maximize(objective), [*feasible, *constraints])
         if not program.is_dcp(dpp=True):
             raise ValueError(f"{self.name}: {type(self.problem.f).__name__}.{self.relaxation} "
                              f"does not give a DPP-compliant concave program")
         interface = _interface_class()(self.options)
-        return CvxpyLayer(program, parameters=[cost], variables=[x], solver=interface)
+        return program, CvxpyLayer(program, parameters=[cost], variables=[x], solver=interface)
 
     def _solve(self, w: torch.Tensor) -> torch.Tensor:
         n = self.problem.n
@@ -414,21 +452,29 @@ class ConvexRelaxationSolver(Solver):
     def _checked(self, x: torch.Tensor) -> torch.Tensor:
         """Reject non-finite or infeasible rows; project the rest onto the feasible set."""
         tol, k = self.options.feasibility_tolerance, float(self.problem.k)
+        groups = capacity = None
+        if self.problem.has_groups:
+            groups, capacity = self.problem.partition_on(x.device)
         with torch.no_grad():
             finite = torch.isfinite(x).all(-1)
             safe = torch.where(finite.unsqueeze(-1), x, 0.0)
-            inside = ((safe >= -tol) & (safe <= 1 + tol)).all(-1) & (safe.sum(-1) <= k + tol)
+            violation = safe.sum(-1) - k
+            if safe.shape[-1]:
+                violation = violation.maximum((-safe).amax(-1)).maximum((safe - 1).amax(-1))
+            if capacity is not None:
+                excess = self.problem.group_sums(safe) - capacity.to(safe.dtype)
+                violation = violation.maximum(excess.amax(-1))
+            inside = violation <= tol
         if not bool(finite.all()):
             bad = {i: "non-finite solution" for i in torch.nonzero(~finite).flatten().tolist()}
             raise _failure(f"{self.name} output", bad, x.shape[0], "")
         if not bool(inside.all()):
             rows = torch.nonzero(~inside).flatten().tolist()
-            worst = float(torch.maximum((-x).amax(-1), (x - 1).amax(-1))
-                          .maximum(x.sum(-1) - k)[rows].max())
+            worst = float(violation[rows].max())
             bad = {i: "infeasible solution" for i in rows}
             raise _failure(f"{self.name} output", bad, x.shape[0],
                            f"violation {worst:.3g} > feas_tol {tol:.3g}")
-        return _ProjectFeasible.apply(x, k)
+        return _ProjectFeasible.apply(x, k, groups, capacity)
 
 
 @register

@@ -216,6 +216,164 @@ def test_nonzero_finite_gradients_on_random_instances(name: str, kind: str, rng,
         assert float(w.grad.abs().max()) > 1e-3
 
 
+# ----------------------------------------------------------------------------- groups
+GROUP_CASES = [("lp", "coverage"), ("lp", "facility"), ("concave", "probabilistic")]
+
+
+def random_partition(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Shuffled group ids, 1-5 elements per group, and capacities 1 or 2 (below the size
+    of every group of two or more, so those can bind)."""
+    sizes: list[int] = []
+    while sum(sizes) < n:
+        sizes.append(min(int(rng.integers(1, 6)), n - sum(sizes)))
+    groups = rng.permutation(np.repeat(np.arange(len(sizes)), sizes))
+    capacity = np.minimum(rng.integers(1, 3, len(sizes)), np.maximum(1, np.array(sizes) - 1))
+    return groups, capacity
+
+
+def direct_grouped(f: relax.SetFunction, relaxation: str, w: np.ndarray, k: int,
+                   lam: float, gamma: float, groups: np.ndarray, capacity: np.ndarray
+                   ) -> np.ndarray:
+    """The grouped program for one cost row, one cvxpy constraint per group."""
+    x = cp.Variable(f.n)
+    value, constraints = getattr(f, relaxation)(x)
+    per_group = [cp.sum(x[np.flatnonzero(groups == r)]) <= int(c)
+                 for r, c in enumerate(capacity)]
+    program = cp.Problem(cp.Maximize(value - lam * w @ x - gamma * cp.sum_squares(x)),
+                         [x >= 0, x <= 1, cp.sum(x) <= k, *per_group, *constraints])
+    program.solve(solver=cp.SCS, eps_abs=1e-10, eps_rel=1e-10, max_iters=200_000)
+    assert program.status == cp.OPTIMAL
+    return x.value
+
+
+def assert_group_feasible(x: torch.Tensor, problem: Problem) -> None:
+    assert_feasible(x, problem.k)
+    assert bool(problem.is_feasible(x, atol=1e-9).all())
+    sums = problem.group_sums(x)
+    assert bool((sums <= problem.capacity.to(x.dtype) + 1e-9).all())
+
+
+def test_lp_and_concave_declare_group_support() -> None:
+    assert get("lp").supports_groups and get("concave").supports_groups
+
+
+@pytest.mark.parametrize(("name", "kind"), GROUP_CASES)
+def test_grouped_forward_matches_direct_cvxpy(name: str, kind: str, rng,
+                                              random_instance) -> None:
+    f = instance(kind, rng, random_instance, n=8, m=14)
+    k, lam, gamma = 5, 1.0, 0.3
+    W = 0.3 * costs(f, rng, (2, 2))  # cheap costs: many elements wanted
+    free = make(name, Problem(f, k=k, lam=lam), gamma=gamma, **TIGHT)(W)
+    for _ in range(100):  # a random partition that the ungrouped answer breaks: not vacuous
+        groups, capacity = random_partition(f.n, rng)
+        problem = Problem(f, k=k, lam=lam, groups=groups, capacity=capacity)
+        if not bool(problem.is_feasible(free, atol=1e-4).all()):
+            break
+    else:
+        pytest.fail("no random partition binds")
+    solver = make(name, problem, gamma=gamma, **TIGHT)
+    x = solver(W)
+    assert x.shape == W.shape
+    for i in range(2):
+        for j in range(2):
+            ref = direct_grouped(f, solver.relaxation, W[i, j].numpy(), k, lam, gamma,
+                                 groups, capacity)
+            np.testing.assert_allclose(x[i, j].numpy(), ref, atol=1e-5)
+    assert_group_feasible(x, problem)
+
+
+@pytest.mark.parametrize("name", ["lp", "concave"])
+def test_grouped_program_is_dpp_with_constant_group_rows(name: str, rng,
+                                                         random_instance) -> None:
+    f = instance("probabilistic", rng, random_instance)
+    groups, capacity = random_partition(f.n, rng)
+    solver = make(name, Problem(f, k=3, groups=groups, capacity=capacity))
+    program = solver.program
+    assert program.is_dpp() and program.is_dcp(dpp=True)
+    assert [p.name() for p in program.parameters()] == ["cost"]
+    A = solver.group_matrix().toarray()
+    assert A.shape == (len(capacity), f.n)
+    np.testing.assert_array_equal(A, (groups[None, :] == np.arange(len(capacity))[:, None]))
+    ungrouped = make(name, Problem(f, k=3)).program
+    assert len(program.constraints) == len(ungrouped.constraints) + 1
+
+
+@pytest.mark.parametrize(("name", "kind"), [("lp", "coverage"), ("concave", "probabilistic")])
+def test_grouped_gradient_matches_central_differences(name: str, kind: str, rng,
+                                                      random_instance) -> None:
+    f = instance(kind, rng, random_instance)
+    groups, capacity = random_partition(f.n, rng)
+    problem = Problem(f, k=3, lam=1.0, groups=groups, capacity=capacity)
+    solver = make(name, problem, gamma=0.5, **TIGHT)
+    c = torch.from_numpy(rng.standard_normal(f.n))
+    candidates = (0.5 * costs(f, rng, (8,))).requires_grad_()
+    (solver(candidates) @ c).sum().backward()  # rows are independent programs
+    best = int(candidates.grad.abs().amax(-1).argmax())  # a row off the vertices
+    w0 = candidates[best].detach()
+    w = w0.clone().requires_grad_()
+    (solver(w) @ c).backward()
+    torch.testing.assert_close(w.grad, candidates.grad[best], atol=1e-9, rtol=0)
+    h = 1e-4
+    step = h * torch.eye(f.n, dtype=F64)
+    with torch.no_grad():
+        x = solver(torch.cat([w0 + step, w0 - step]))
+    fd = (x[: f.n] @ c - x[f.n:] @ c) / (2 * h)
+    assert float(fd.abs().max()) > 1e-2
+    torch.testing.assert_close(w.grad, fd, atol=1e-3 * float(fd.abs().max()), rtol=0)
+
+
+def test_grouped_output_feasible_with_default_solver(rng, random_instance,
+                                                     random_costs) -> None:
+    inst = random_instance("coverage", 9, 12, rng)
+    for k in (2, 9):
+        groups, capacity = random_partition(inst.n, rng)
+        problem = Problem(inst.f, k=k, lam=0.5, groups=groups, capacity=capacity)
+        W = torch.from_numpy(random_costs(inst, rng, (4,), negative=True))
+        assert_group_feasible(make("lp", problem)(W), problem)
+
+
+def test_group_round_off_is_projected_and_real_violations_raise(rng,
+                                                                 random_instance) -> None:
+    f = instance("coverage", rng, random_instance)
+    groups = np.array([0, 0, 0, 1, 1, 2])
+    problem = Problem(f, k=f.n, groups=groups, capacity=[1, 2, 1])
+    layer = make("lp", problem)
+    tol = layer.options.feasibility_tolerance
+    # Within feas_tol: group 0 sums to 1 + tol/2, group 2 to 1 + tol/4.
+    x = torch.tensor([[0.5, 0.5, tol / 2, 0.9, 0.9, 1 + tol / 4]], dtype=F64,
+                     requires_grad=True)
+    y = layer._checked(x)
+    assert_group_feasible(y, problem)
+    torch.testing.assert_close(problem.group_sums(y.detach()),
+                               torch.tensor([[1.0, 1.8, 1.0]], dtype=F64), atol=1e-15, rtol=0)
+    y.sum().backward()
+    assert torch.equal(x.grad, torch.ones_like(x))  # identity gradient
+    # Beyond feas_tol on a group only (bounds and sum(x) <= k hold): SolverError.
+    bad = torch.tensor([[0.5, 0.5, 0.0, 0.9, 0.9, 1.0], [0.5, 0.5, 0.1, 0.0, 0.0, 0.0]],
+                       dtype=F64)
+    with pytest.raises(SolverError, match=r"1 of 2 rows failed.*violation 0\.1") as err:
+        layer._checked(bad)
+    assert err.value.status == "infeasible solution" and err.value.rows == [1]
+
+
+def test_group_violating_answer_from_the_solver_raises(rng, random_instance,
+                                                       monkeypatch) -> None:
+    f = instance("coverage", rng, random_instance)
+    problem = Problem(f, k=f.n, groups=np.arange(f.n) // 3, capacity=1)
+    layer = make("lp", problem)
+    original = convex._DiffcpRows._solve_row
+
+    def corrupt(self, *args, **kwargs):
+        row = original(self, *args, **kwargs)
+        row.x = np.full_like(row.x, 0.5)  # inside the box, but 1.5 in a group of three
+        return row
+
+    monkeypatch.setattr(convex._DiffcpRows, "_solve_row", corrupt)
+    with pytest.raises(SolverError) as err:
+        layer(costs(f, rng, (2,)))
+    assert err.value.status == "infeasible solution" and err.value.rows == [0, 1]
+
+
 # ----------------------------------------------------------------------------- failures
 @pytest.mark.parametrize(("solver", "status"), [("CLARABEL", "MaxIterations"),
                                                 ("SCS", "solved (inaccurate - reached max_iters)")])
