@@ -23,7 +23,8 @@ y(w)``, and the gradient is exactly 0, the true derivative of the (constant) out
 own factor 2 in its scores ``f(e|S) - 2 lam w_e`` lives inside the black box: we perturb its
 input, never its internals. CSG is a greedy heuristic, not an exact argmin, so the
 interpolation is applied to the map it actually computes; the backward pass costs one more
-batched CSG call.
+batched CSG call. With a partition matroid (``Problem`` groups) both calls are the
+constrained CSG, so ``y(w)`` and ``y(w')`` are feasible and the formula is unchanged.
 
 Reference: Vlastelica (Pogancic), Paulus, Musil, Martius, Rolinek, "Differentiation of
 blackbox combinatorial solvers", ICLR 2020.
@@ -84,6 +85,7 @@ class BlackboxCSG(Solver):
     name = "dbb"
     description = "CSG with blackbox interpolation gradients (Vlastelica et al. 2020)"
     differentiable = True
+    supports_groups = True
 
     @dataclasses.dataclass(frozen=True)
     class Options:

@@ -10,6 +10,14 @@ lowest index) and add it if that score is positive.
 * Distorted greedy (``alpha_i = (1 - 1/k)^(k-i-1), beta = 1``, skip instead of stop):
   ``f(S) - lam c(S) >= (1 - 1/e) f(OPT) - lam c(OPT)``. Harshaw et al., ICML 2019.
 
+With a partition matroid (``Problem(groups=..., capacity=...)``) the candidates at each
+step are the unselected elements whose group still has room (``|S cap r| < c_r``), and the
+loop runs ``problem.budget`` steps; a row whose groups are all full has no candidate and
+stops (or, distorted, skips). The feasible sets then form a matroid (a partition matroid
+truncated to rank ``k``), on which greedy is a 1/2-approximation for monotone ``f`` at
+``lam = 0``: Fisher, Nemhauser, Wolsey, "An analysis of approximations for maximizing
+submodular set functions II", 1978.
+
 The loop is vectorized over batch rows: rows that stop are frozen by a mask, and the
 loop ends early once every row has stopped. The gains come from ``f.greedy_state``:
 coverage functions update only the gains of elements sharing a target with the element
@@ -22,6 +30,7 @@ coverage functions evaluate locally.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import torch
@@ -32,9 +41,23 @@ from solvers.problem import Problem
 from solvers.registry import register
 
 __all__ = ["CostScaledGreedy", "DistortedGreedy", "ExactEnumeration", "NaiveGreedy",
-           "greedy_select"]
+           "blocked", "count_feasible_sets", "greedy_select"]
 
 MAX_EXACT_N = 25
+# With groups, exact enumerates feasible sets only, and refuses more than this many.
+MAX_EXACT_SETS = 1 << MAX_EXACT_N
+
+
+def blocked(problem: Problem, mask: torch.Tensor) -> torch.Tensor:
+    """``(..., n)`` bool: elements that are not candidates for the sets ``mask``.
+
+    An element is blocked once chosen and, with groups, once its group holds ``c_r``
+    elements (``problem.room(mask) <= 0``).
+    """
+    out = mask.bool()
+    if problem.has_groups:
+        out = out | (problem.room(mask) <= 0)
+    return out
 
 
 def greedy_select(problem: Problem, w: torch.Tensor, cost_scale: float,
@@ -44,7 +67,8 @@ def greedy_select(problem: Problem, w: torch.Tensor, cost_scale: float,
 
     The gains come from ``f.greedy_state`` (``incremental=True``): coverage functions update
     them where they change after each pick, other functions re-evaluate ``f.gains``.
-    ``incremental=False`` always re-evaluates (the reference path). ``w`` must already be
+    ``incremental=False`` always re-evaluates (the reference path). With groups only
+    elements whose group has room are candidates (:func:`blocked`). ``w`` must already be
     validated (``problem.check_costs``): the masks built here are not re-checked.
     """
     f, lam, budget = problem.f, problem.lam, problem.budget
@@ -55,11 +79,12 @@ def greedy_select(problem: Problem, w: torch.Tensor, cost_scale: float,
         gains = state.gains
         if distorted:
             gains = (1 - 1 / budget) ** (budget - step - 1) * gains
-        score = (gains - penalty).masked_fill(state.mask.bool(), -math.inf)
+        out = blocked(problem, state.mask)
+        score = (gains - penalty).masked_fill(out, -math.inf)
         best, index = score.max(-1)  # first maximal index: ties to the lowest index
         if not state.exact:
             alpha = (1 - 1 / budget) ** (budget - step - 1) if distorted else 1.0
-            best, index = _settle_near_ties(state, score, best, index, alpha, penalty)
+            best, index = _settle_near_ties(state, score, best, index, alpha, penalty, out)
         take = active & (best > 0)
         if stop:
             active = take
@@ -70,8 +95,8 @@ def greedy_select(problem: Problem, w: torch.Tensor, cost_scale: float,
 
 
 def _settle_near_ties(state: GreedyState, score: torch.Tensor, best: torch.Tensor,
-                      index: torch.Tensor, alpha: float, penalty: torch.Tensor
-                      ) -> tuple[torch.Tensor, torch.Tensor]:
+                      index: torch.Tensor, alpha: float, penalty: torch.Tensor,
+                      out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Re-decide each row among the scores within rounding of its best one.
 
     An inexact (incrementally updated) state can break a tie that a full evaluation makes
@@ -115,7 +140,8 @@ def lazy_cost_scaled_greedy(problem: Problem, w: torch.Tensor, refresh: int = 8
     width = max(1, min(refresh, w.shape[-1]))
     for _ in range(budget):
         fresh = torch.zeros_like(mask, dtype=torch.bool)
-        bound = bound.masked_fill(mask.bool(), -math.inf)
+        # Blocked elements stay blocked (sets and group counts only grow): -inf for good.
+        bound = bound.masked_fill(blocked(problem, mask), -math.inf)
         while True:
             best, index = bound.max(-1)
             idx = index.unsqueeze(-1)
@@ -151,6 +177,7 @@ class CostScaledGreedy(Solver):
 
     name = "csg"
     description = "Cost-Scaled Greedy, 1/2-approximation (Nikolakaki et al. 2021; seed Alg. 1)"
+    supports_groups = True
 
     @dataclasses.dataclass(frozen=True)
     class Options:
@@ -170,10 +197,16 @@ class CostScaledGreedy(Solver):
 
 @register
 class NaiveGreedy(Solver):
-    """Naive greedy on the unscaled gain ``f(e|S) - lam w_e`` (the seed's NG)."""
+    """Naive greedy on the unscaled gain ``f(e|S) - lam w_e`` (the seed's NG).
+
+    With groups and ``lam = 0`` it is the classic greedy on a matroid (the partition
+    matroid truncated to rank ``k`` is one), so ``f(S) >= f(OPT) / 2`` for monotone ``f``
+    (Fisher, Nemhauser, Wolsey 1978).
+    """
 
     name = "greedy"
     description = "naive greedy on f(e|S) - lam*w_e, no guarantee (Nemhauser et al. 1978)"
+    supports_groups = True
 
     @torch.no_grad()
     def _solve(self, w: torch.Tensor) -> torch.Tensor:
@@ -186,23 +219,132 @@ class DistortedGreedy(Solver):
 
     name = "distorted-greedy"
     description = "distorted greedy, f - c >= (1-1/e) f(OPT) - c(OPT) (Harshaw et al. 2019)"
+    supports_groups = True
 
     @torch.no_grad()
     def _solve(self, w: torch.Tensor) -> torch.Tensor:
         return greedy_select(self.problem, w, cost_scale=1.0, distorted=True, stop=False)
 
 
+def count_feasible_sets(problem: Problem) -> int:
+    """The number of feasible sets of ``problem`` (the empty set included).
+
+    Without groups ``sum_{j <= min(k, n)} C(n, j)``; with groups the coefficient sum, up to
+    degree ``k``, of ``prod_r sum_{j <= c_r} C(|r|, j) z^j`` (one factor per group).
+    """
+    n = problem.n
+    if not problem.has_groups:
+        return sum(math.comb(n, j) for j in range(min(problem.k, n) + 1))
+    return _Enumeration(problem).total
+
+
+class _Enumeration:
+    """The feasible sets of a grouped problem, numbered ``0..total-1``, and their masks.
+
+    A set takes one option per group (a subset of the group's elements of size ``j <=
+    min(c_r, |r|)``) with sizes summing to at most the budget ``K``. ``ways[r][t]`` counts
+    the choices for groups ``r..G-1`` with at most ``t`` elements in all,
+    ``ways[r][t] = sum_j C(|r|, j) ways[r + 1][t - j]``, and a set's number is read in
+    mixed radix from it (group-major, options by size then lexicographically): an index is
+    turned into its set in ``G`` vectorized steps, so enumerating costs the number of
+    feasible sets, not ``2^n`` or the product of the groups' option counts.
+    """
+
+    def __init__(self, problem: Problem) -> None:
+        assert problem.groups is not None and problem.capacity is not None
+        self.n = problem.n
+        self.top = top = problem.budget
+        ids = problem.groups.tolist()
+        members: list[list[int]] = [[] for _ in range(problem.num_groups)]
+        for e, r in enumerate(ids):
+            members[r].append(e)
+        self.members = members
+        self.limits = [min(int(c), len(m), top) for c, m in zip(problem.capacity.tolist(),
+                                                                 members, strict=True)]
+        ways = [[1] * (top + 1)]
+        for m, limit in zip(reversed(members), reversed(self.limits), strict=True):
+            after = ways[0]
+            ways.insert(0, [sum(math.comb(len(m), j) * after[t - j]
+                                for j in range(min(limit, t) + 1)) for t in range(top + 1)])
+        self.ways = ways
+        self.total = ways[0][top]
+        self._tables: dict[str, list[tuple[torch.Tensor, ...]]] = {}
+
+    def tables(self, device: torch.device) -> list[tuple[torch.Tensor, ...]]:
+        """Per group: ``(ways[r + 1], C(|r|, j), first option of size j, option table)``."""
+        key = str(device)
+        if key not in self._tables:
+            out = []
+            for r, (m, limit) in enumerate(zip(self.members, self.limits, strict=True)):
+                combos = [c for j in range(limit + 1) for c in itertools.combinations(m, j)]
+                table = torch.full((len(combos), max(limit, 1)), self.n, dtype=torch.int64)
+                for row, c in enumerate(combos):
+                    table[row, :len(c)] = torch.tensor(c, dtype=torch.int64)
+                comb = [math.comb(len(m), j) for j in range(limit + 1)]
+                start = [sum(comb[:j]) for j in range(limit + 1)]
+                out.append(tuple(torch.tensor(v, dtype=torch.int64, device=device)
+                                 for v in (self.ways[r + 1], comb, start)) + (table.to(device),))
+            self._tables[key] = out
+        return self._tables[key]
+
+    def masks(self, codes: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """``(C, n)`` 0/1 masks of the feasible sets numbered ``codes`` (``(C,)`` int64)."""
+        q = codes.clone()
+        t = torch.full_like(q, self.top)
+        out = torch.zeros((q.shape[0], self.n + 1), dtype=dtype, device=q.device)
+        for after, comb, start, table in self.tables(q.device):
+            left = t.unsqueeze(-1) - torch.arange(comb.shape[0], device=q.device)  # (C, J)
+            inner = torch.where(left >= 0, after[left.clamp(min=0)], 0)
+            blocks = comb * inner
+            ends = blocks.cumsum(-1)
+            size = (q.unsqueeze(-1) >= ends).sum(-1, keepdim=True)  # this group's set size
+            q = q - (ends.gather(-1, size) - blocks.gather(-1, size)).squeeze(-1)
+            rest = inner.gather(-1, size).squeeze(-1)
+            option = start[size.squeeze(-1)] + torch.div(q, rest, rounding_mode="floor")
+            q = q % rest
+            t = t - size.squeeze(-1)
+            out.scatter_(-1, table[option], 1.0)  # padding points at the spare column n
+        return out[:, :self.n]
+
+
+def _bitmask_rank(masks: torch.Tensor) -> torch.Tensor:
+    """``(C,)`` each row's rank in increasing bitmask order (element ``i`` is bit ``i``).
+
+    Least-significant-digit radix sort: stable sorts by column ``0``, then ``1``, ...,
+    ``n - 1``, so the last (the highest bit) decides first; works for any ``n``.
+    """
+    order = torch.arange(masks.shape[0], device=masks.device)
+    for i in range(masks.shape[-1]):
+        order = order[torch.sort(masks[order, i], stable=True).indices]
+    rank = torch.empty_like(order)
+    rank[order] = torch.arange(order.shape[0], device=order.device)
+    return rank
+
+
+def _precedes(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Per row, whether mask ``a`` comes before mask ``b`` in increasing bitmask order."""
+    diff = a != b
+    pos = torch.arange(a.shape[-1], device=a.device).expand(a.shape)
+    top = torch.where(diff, pos, -1).max(-1).values  # the highest differing bit
+    return (top >= 0) & (a.gather(-1, top.clamp(min=0).unsqueeze(-1)).squeeze(-1) == 0)
+
+
 @register
 class ExactEnumeration(Solver):
-    """The best subset of size ``<= k`` by enumerating all of them (``n <= 25``).
+    """The best feasible set by enumerating all of them.
 
-    Subsets are visited in increasing bitmask order (element ``i`` is bit ``i``); among
-    equal values the first visited wins. ``f`` is evaluated once per subset per call, in
-    chunks, and shared by all batch rows.
+    Without groups: every subset of size ``<= k`` (``n <= 25``), visited in increasing
+    bitmask order (element ``i`` is bit ``i``); among equal values the first visited wins.
+    With groups: only the feasible sets (at most ``c_r`` per group and ``k`` in all, see
+    :func:`count_feasible_sets`; at most ``2^25`` of them, whatever ``n``), numbered group
+    by group; among equal values the one first in increasing bitmask order still wins.
+    ``f`` is evaluated once per set per call, in chunks, and shared by all batch rows.
     """
 
     name = "exact"
-    description = f"exact optimum by enumeration of all subsets of size <= k (n <= {MAX_EXACT_N})"
+    description = (f"exact optimum by enumerating the feasible sets (n <= {MAX_EXACT_N}, or "
+                   f"<= 2^{MAX_EXACT_N} sets with groups)")
+    supports_groups = True
 
     @dataclasses.dataclass(frozen=True)
     class Options:
@@ -215,12 +357,22 @@ class ExactEnumeration(Solver):
 
     def __init__(self, problem: Problem, **options: object) -> None:
         super().__init__(problem, **options)
-        if problem.n > MAX_EXACT_N:
+        self._sets: _Enumeration | None = None
+        if problem.has_groups:
+            sets = _Enumeration(problem)
+            if sets.total > MAX_EXACT_SETS:
+                raise ValueError(f"problem: exact enumeration refuses {sets.total} feasible "
+                                 f"sets > 2^{MAX_EXACT_N} (n = {problem.n}, "
+                                 f"{problem.num_groups} groups); use csg")
+            self._sets = sets
+        elif problem.n > MAX_EXACT_N:
             raise ValueError(f"problem: exact enumeration refuses n = {problem.n} > "
                              f"{MAX_EXACT_N} (2^{problem.n} subsets); use csg")
 
     @torch.no_grad()
     def _solve(self, w: torch.Tensor) -> torch.Tensor:
+        if self._sets is not None:
+            return self._solve_feasible(w, self._sets)
         n, k, lam = self.problem.n, self.problem.budget, self.problem.lam
         bits = torch.arange(n, device=w.device)
         flat = w.reshape(-1, n)
@@ -238,4 +390,26 @@ class ExactEnumeration(Solver):
             better = val > best_val
             best_val = torch.where(better, val, best_val)
             best_mask = torch.where(better.unsqueeze(-1), masks[idx], best_mask)
+        return best_mask.reshape(w.shape)
+
+    def _solve_feasible(self, w: torch.Tensor, sets: _Enumeration) -> torch.Tensor:
+        """Grouped problems: the feasible sets only, ties to the lowest bitmask."""
+        n, lam = self.problem.n, self.problem.lam
+        flat = w.reshape(-1, n)
+        best_val = torch.full((flat.shape[0],), -math.inf, dtype=w.dtype, device=w.device)
+        best_mask = torch.zeros_like(flat)
+        for start in range(0, sets.total, self.options.chunk):
+            codes = torch.arange(start, min(start + self.options.chunk, sets.total),
+                                 device=w.device)
+            masks = sets.masks(codes, w.dtype)
+            values = self.problem.f.value(masks) - lam * flat @ masks.T  # (B, C)
+            val, idx = values.max(-1)
+            tied = values == val.unsqueeze(-1)
+            if bool((tied.sum(-1) > 1).any()):  # the chunk is not in bitmask order
+                key = torch.where(tied, _bitmask_rank(masks), masks.shape[0])
+                idx = key.argmin(-1)
+            cand = masks[idx]
+            better = (val > best_val) | ((val == best_val) & _precedes(cand, best_mask))
+            best_val = torch.where(better, val, best_val)
+            best_mask = torch.where(better.unsqueeze(-1), cand, best_mask)
         return best_mask.reshape(w.shape)

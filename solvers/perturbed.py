@@ -12,6 +12,9 @@ Antithetic pairs use the noise's quantile function, ``(G(U), G(1 - U))``, since 
 Gumbel draw is not Gumbel. With Gumbel noise, ``k = 1`` and a modular ``f``,
 ``E[y_e] = softmax(s / beta)_e (1 - exp(-sum_j exp(s_j / beta)))`` with ``beta = 2 lam
 sigma``: the stop option's score is not perturbed (the tests check this identity).
+With a partition matroid (``Problem`` groups) ``y`` is the constrained CSG: every sample
+is feasible, hence so is their mean (the feasible polytope is convex), and the estimator
+is unchanged (it only needs ``y`` as a black box of the perturbed costs).
 
 Reference: Berthet, Blondel, Teboul, Cuturi, Vert, Bach, "Learning with differentiable
 perturbed optimizers", NeurIPS 2020.
@@ -108,7 +111,8 @@ class PerturbedCSG(Solver):
     """CSG averaged over cost perturbations, with the perturbed-optimizer Jacobian.
 
     Forward: ``mean_s CSG(w - sigma Z_s)`` over ``samples`` draws (all batch rows and
-    samples in one batched CSG call), in ``[0, 1]^n`` with ``sum <= k``. Backward:
+    samples in one batched CSG call), in ``[0, 1]^n`` with ``sum <= k`` (and every group's
+    sum within its capacity). Backward:
     ``grad_output @ J`` with ``J = -mean_s (y_s - b_s) grad nu(Z_s)^T / sigma`` (module
     docstring for the derivation). The output is random in ``train()`` and ``eval()``.
 
@@ -125,6 +129,7 @@ class PerturbedCSG(Solver):
     name = "perturbed"
     description = "perturbed CSG, Monte Carlo Jacobian (Berthet et al. 2020)"
     differentiable = True
+    supports_groups = True
 
     @dataclasses.dataclass(frozen=True)
     class Options:

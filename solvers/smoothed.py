@@ -1,11 +1,13 @@
 """Smoothed greedy: CSG with each argmax replaced by a softmax draw, REINFORCE Jacobian.
 
-Start from ``S_0 = {}``. At step ``t = 0..k-1``, while not stopped, score the unselected
-elements and a stop option by CSG's scaled gains,
+Start from ``S_0 = {}``. At step ``t = 0..K-1`` (``K = problem.budget``), while not
+stopped, score the candidates ``C_t`` (elements not in ``S_t``; with groups, only those
+whose group has room, ``|S_t cap r| < c_r``) and a stop option by CSG's scaled gains,
 
-    d_e = f(e|S_t) - 2 lam w_e   (e not in S_t),      d_stop = 0,
+    d_e = f(e|S_t) - 2 lam w_e   (e in C_t),      d_stop = 0,
 
-and draw ``e_t ~ p_t = softmax(d / epsilon)`` (selected elements get probability 0). Drawing
+and draw ``e_t ~ p_t = softmax(d / epsilon)`` over ``C_t`` and stop (other elements get
+probability 0; with no candidate left the draw is "stop"). Drawing
 "stop" ends the trajectory, exactly as CSG stops at a non-positive best score (and as
 D-CSG's dummy). The decision ``y`` is the 0/1 indicator of the final set; the forward pass
 returns the mean of ``y`` over ``samples`` trajectories, an estimate of ``E[y]``. As
@@ -18,7 +20,8 @@ returns the mean of ``y`` over ``samples`` trajectories, an estimate of ``E[y]``
 
 for any baseline ``b`` independent of the trajectory (we use the leave-one-out mean of the
 other samples, unbiased). The gains ``f(e|S_t)`` depend on the trajectory, not on ``w``,
-and ``d d_j / d w_j = -2 lam`` for unselected ``j``, so the score is analytic:
+and ``d d_j / d w_j = -2 lam`` for candidates ``j`` (a non-candidate's logit is
+``-inf`` whatever ``w``, and its ``p_t(j) = 0``), so the score is analytic:
 
     d log p(traj) / d w_j = -(2 lam / epsilon) sum_{t active} ([e_t = j] - p_t(j)),
 
@@ -41,6 +44,7 @@ import torch
 from relax.validation import check_real
 from solvers.base import Solver
 from solvers.dcsg import gumbel_noise
+from solvers.discrete import blocked
 from solvers.perturbed import center_samples, monte_carlo_output
 from solvers.registry import register
 
@@ -53,8 +57,9 @@ class SmoothedGreedy(Solver):
 
     Forward: mean over ``samples`` sampled trajectories of the 0/1 selection (all batch
     rows and samples advance together, one batched gains evaluation per step), in
-    ``[0, 1]^n`` with ``sum <= k``. Backward: ``grad_output @ J`` with the REINFORCE
-    estimator of the module docstring. The output is random in ``train()`` and ``eval()``.
+    ``[0, 1]^n`` with ``sum <= k`` (and every group's sum within its capacity). Backward:
+    ``grad_output @ J`` with the REINFORCE estimator of the module docstring. The output
+    is random in ``train()`` and ``eval()``.
 
     Options:
         samples: trajectories per batch row (>= 1; the baseline needs >= 2).
@@ -65,6 +70,7 @@ class SmoothedGreedy(Solver):
     name = "smoothed-greedy"
     description = "smoothed CSG, softmax draws, score-function Jacobian (Sakaue 2021)"
     differentiable = True
+    supports_groups = True
 
     @dataclasses.dataclass(frozen=True)
     class Options:
@@ -89,7 +95,8 @@ class SmoothedGreedy(Solver):
         stop = torch.zeros((penalty.shape[0], 1), dtype=w.dtype, device=w.device)
         active = torch.ones(penalty.shape[0], dtype=torch.bool, device=w.device)
         for _ in range(self.problem.budget):
-            gains = (f.gains(mask) - penalty).masked_fill(mask.bool(), -math.inf)
+            gains = (f.gains(mask) - penalty).masked_fill(blocked(self.problem, mask),
+                                                          -math.inf)
             logits = torch.cat([gains, stop], dim=-1) / eps
             p = torch.softmax(logits, dim=-1)
             # Gumbel-max: argmax(logits + G) is a draw from softmax(logits).
