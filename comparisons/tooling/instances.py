@@ -13,7 +13,11 @@ Keys (JSON object or ``.npz`` arrays):
   ``.npz`` array of a float or bool dtype); equal-length rows of integers need it;
 * probabilistic: ``probs`` (an ``(n, m)`` matrix) and optional ``weights``;
 * facility: ``similarity`` (an ``(n, m)`` matrix); tabular: ``values`` (2^n numbers);
-* ``k`` (int), optional ``lam`` (default 1.0), and ``w``: costs ``(n,)`` or ``(B, n)``.
+* ``k`` (int), optional ``lam`` (default 1.0), and ``w``: costs ``(n,)`` or ``(B, n)``;
+* optional partition matroid: ``groups`` (one int group id ``0..G-1`` per element) and
+  ``capacity`` (an int for every group, or one int per group; default 1), passed to
+  :class:`~solvers.Problem`; with ``groups``, ``k`` may be left out (the sum of the
+  capacities).
 
 A malformed file is an :class:`InstanceError` (a ``ValueError``) naming the key.
 """
@@ -44,6 +48,8 @@ _FUNCTIONS = {"coverage": ("incidence", True), "probabilistic": ("probs", True),
 # Coverage only: how ``incidence`` is laid out, and m for index lists.
 _LAYOUT_KEYS = ("incidence_format", "num_targets")
 _FORMATS = ("matrix", "lists")
+# The optional partition matroid (solvers.Problem's groups and capacity).
+_PARTITION_KEYS = ("groups", "capacity")
 
 
 class InstanceError(ValueError):
@@ -101,7 +107,8 @@ def load_instance(path: str | Path, costs: bool = True) -> tuple[Problem, torch.
     key, weighted = _FUNCTIONS[kind]
     if key not in data:
         raise InstanceError(f"{key}: missing; a {kind} instance needs it")
-    unknown = set(data) - {"function", key, "weights", "k", "lam", "w", *_LAYOUT_KEYS}
+    unknown = set(data) - {"function", key, "weights", "k", "lam", "w", *_LAYOUT_KEYS,
+                           *_PARTITION_KEYS}
     if unknown:
         raise InstanceError(f"instance: unknown key(s) {', '.join(sorted(unknown))}")
     if "weights" in data and not weighted:
@@ -110,8 +117,14 @@ def load_instance(path: str | Path, costs: bool = True) -> tuple[Problem, torch.
         if extra in data and kind != "coverage":
             raise InstanceError(f'{extra}: only for function = "coverage"; a {kind} '
                                 f"instance's {key} is always a matrix")
+    if "capacity" in data and "groups" not in data:
+        raise InstanceError("capacity: only with groups (the partition matroid: one group id "
+                            "per element)")
     # The scalars and the costs first: a file with several faults reports the simple one.
-    k, lam = _scalar(data, "k", int), _scalar(data, "lam", float, 1.0)
+    k = _scalar(data, "k", int) if "k" in data or "groups" not in data else None
+    lam = _scalar(data, "lam", float, 1.0)
+    groups = _int_entries(data, "groups")
+    capacity = _int_entries(data, "capacity", 1)
     w = _costs(data) if costs or "w" in data else None
     f: SetFunction
     try:
@@ -123,7 +136,7 @@ def load_instance(path: str | Path, costs: bool = True) -> tuple[Problem, torch.
             f = FacilityLocation(_matrix(data[key], key))
         else:
             f = TabularFunction(data[key])
-        problem = Problem(f, k=k, lam=lam)
+        problem = _problem(f, k, lam, groups, capacity)
         if w is not None:
             problem.check_costs(w)
     except (TypeError, ValueError) as err:
@@ -131,6 +144,37 @@ def load_instance(path: str | Path, costs: bool = True) -> tuple[Problem, torch.
             raise
         raise InstanceError(str(err)) from None
     return problem, w
+
+
+def _int_entries(data: dict[str, Any], key: str, default: Any = None) -> Any:
+    """``groups`` or ``capacity`` as read: an int, a list or array of ints, or ``default``
+    when absent. JSON booleans, which numpy would read as 0 and 1, are refused here; every
+    other check is :class:`~solvers.Problem`'s."""
+    if key not in data:
+        return default
+    value = data[key]
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value.item()
+    entries = value if isinstance(value, list) else [value]
+    for i, v in enumerate(entries):
+        if isinstance(v, bool | np.bool_):
+            where = f" (entry {i})" if isinstance(value, list) else ""
+            raise InstanceError(f"{key}: expected integers, found the boolean {v!r}{where}")
+    return value
+
+
+def _problem(f: SetFunction, k: int | None, lam: float, groups: Any, capacity: Any
+             ) -> Problem:
+    """``Problem(f, ...)``; its errors name ``k``, ``lam``, ``groups`` or ``capacity``, and
+    one that does not is given the key it came from."""
+    try:
+        return Problem(f, k=k, lam=lam, groups=groups, capacity=capacity)
+    except (TypeError, ValueError) as err:
+        text = str(err)
+        if text.split(":", 1)[0] in {"k", "lam", *_PARTITION_KEYS}:
+            raise InstanceError(text) from None
+        key = "groups" if groups is not None else "k"
+        raise InstanceError(f"{key}: {text}") from None
 
 
 def _costs(data: dict[str, Any]) -> torch.Tensor:
@@ -303,7 +347,8 @@ def _index_lists(rows: Any, kinds: set[str]) -> list[np.ndarray]:
 
 def instance_dict(problem: Problem, w: torch.Tensor | np.ndarray) -> dict[str, Any]:
     """The instance-file keys of ``(problem, w)`` as JSON-ready values (the inverse of
-    :func:`load_instance`, for weighted and probabilistic coverage and facility location)."""
+    :func:`load_instance`, for weighted and probabilistic coverage and facility location),
+    with ``groups`` and ``capacity`` where the problem has them."""
     f = problem.f
     out: dict[str, Any]
     if isinstance(f, WeightedCoverage):
@@ -322,4 +367,6 @@ def instance_dict(problem: Problem, w: torch.Tensor | np.ndarray) -> dict[str, A
         raise TypeError(f"problem: no instance format for {type(f).__name__}")
     out.update(k=int(problem.k), lam=float(problem.lam),
                w=np.asarray(torch.as_tensor(w, dtype=torch.float64)).tolist())
+    if problem.groups is not None and problem.capacity is not None:
+        out.update(groups=problem.groups.tolist(), capacity=problem.capacity.tolist())
     return out

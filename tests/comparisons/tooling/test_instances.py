@@ -284,3 +284,133 @@ def test_solve_refuses_the_reported_file_with_a_usage_error(tmp_path):
     fixed = _solve(str(_write(tmp_path, _coverage(incidence_format="matrix"))))
     assert fixed.exit_code == 0, fixed.output
     assert json.loads(fixed.stdout)["function"].startswith("WeightedCoverage(n=12, m=100,")
+
+
+# ------------------------------------------------------------- partition matroid
+GROUPS = [0, 0, 0, 1, 1, 2]
+
+
+def _grouped(**changes: Any) -> dict[str, Any]:
+    """Six elements over seven targets in three groups (capacities 1, 2, 1): without the
+    groups, csg takes three elements of group 0."""
+    data: dict[str, Any] = {"function": "coverage", "incidence": [[0], [1], [2], [3], [4],
+                                                                  [5, 6]],
+                            "weights": [5.0, 4.0, 3.0, 6.0, 2.0, 1.0, 1.5], "lam": 1.0,
+                            "w": [[0.5] * 6, [0.1, 3.0, 0.1, 0.1, 0.1, 0.1]],
+                            "groups": GROUPS, "capacity": [1, 2, 1]}
+    data.update(changes)
+    return {k: v for k, v in data.items() if v is not None}
+
+
+def test_groups_and_capacity_reach_the_problem(tmp_path):
+    problem, _ = load_instance(_write(tmp_path, _grouped()))
+    assert problem.has_groups and problem.groups.tolist() == GROUPS
+    assert problem.capacity.tolist() == [1, 2, 1]
+    assert problem.k == 4  # k left out: the sum of the capacities
+    problem, _ = load_instance(_write(tmp_path, _grouped(capacity=2, k=3)))
+    assert problem.capacity.tolist() == [2, 2, 2] and problem.k == 3
+    problem, _ = load_instance(_write(tmp_path, _grouped(capacity=None)))
+    assert problem.capacity.tolist() == [1, 1, 1]  # Problem's default
+    path = tmp_path / "grouped.npz"
+    data = _grouped()
+    np.savez(path, **{key: np.asarray(v) for key, v in data.items()
+                      if key not in ("incidence", "weights", "capacity")},
+             incidence=np.arange(6)[:, None], incidence_format=np.array("lists"),
+             capacity=np.array(2))
+    problem, _ = load_instance(path)
+    assert problem.groups.tolist() == GROUPS and problem.capacity.tolist() == [2, 2, 2]
+
+
+def test_grouped_instance_solved_by_csg_from_a_file_equals_the_direct_call(tmp_path):
+    from solvers import get, make
+
+    if not get("csg").supports_groups:
+        pytest.skip("csg does not declare supports_groups yet (issue 18, another change)")
+    data = _grouped()
+    out = _solve(str(_write(tmp_path, data)), "--solver", "csg")
+    assert out.exit_code == 0, out.output
+    res = json.loads(out.stdout)
+    f = WeightedCoverage(data["incidence"], data["weights"], num_targets=7)
+    problem = Problem(f, lam=1.0, groups=GROUPS, capacity=[1, 2, 1])
+    w = torch.tensor(data["w"], dtype=torch.float64)
+    solver = make("csg", problem)
+    solver.eval()
+    with torch.no_grad():
+        x = solver(w)
+    assert res["x"] == x.tolist() and res["k"] == 4
+    assert res["selected"] == [row.nonzero().flatten().tolist() for row in x]
+    assert bool(problem.is_feasible(torch.tensor(res["x"], dtype=torch.float64)).all())
+    # The groups bind: the same costs without them overfill group 0.
+    free = make("csg", Problem(f, k=4, lam=1.0))(w)
+    assert not bool(problem.is_feasible(free).all())
+
+
+def test_solve_with_a_solver_without_groups_is_a_usage_error(tmp_path, monkeypatch):
+    from solvers import get
+
+    # Issue 18 gives every shipped solver groups; pretend one has not got them.
+    monkeypatch.setattr(get("greedy"), "supports_groups", False)
+    out = _solve(str(_write(tmp_path, _grouped())), "--solver", "greedy")
+    assert out.exit_code == 2 and out.stdout == ""
+    assert isinstance(out.exception, SystemExit)  # a usage error, not a traceback
+    assert "greedy: does not support the partition-matroid constraint" in out.output
+    # Without groups the same solver runs.
+    plain = _solve(str(_write(tmp_path, _grouped(groups=None, capacity=None, k=2))),
+                   "--solver", "greedy")
+    assert plain.exit_code == 0, plain.output
+
+
+BAD_GROUPS: list[tuple[str, dict[str, Any], str]] = [
+    ("groups too short", {"groups": [0, 0, 1, 1, 2]},
+     r"^groups: expected one group id per element, shape \(6,\), got \(5,\)"),
+    ("negative group id", {"groups": [0, 0, -1, 1, 1, 2]}, r"^groups: expected ids 0\.\.G-1"),
+    ("unused group id", {"groups": [0, 0, 0, 1, 1, 3], "capacity": 1},
+     r"^groups: ids must be 0\.\.G-1 with every id used; no element in group\(s\) \[2\]"),
+    ("float group ids", {"groups": [0, 0, 0.5, 1, 1, 2]}, r"^groups: expected .*integers"),
+    ("bool group ids", {"groups": [0, 0, True, 1, 1, 2]},
+     r"^groups: expected integers, found the boolean True \(entry 2\)"),
+    ("string groups", {"groups": "robots"}, r"^groups: expected .*integers"),
+    ("nested groups", {"groups": [[0, 0, 0], [1, 1, 2]]}, r"^groups: expected .*got shape"),
+    ("negative capacity", {"capacity": [1, -2, 1]}, r"^capacity: must be >= 0, got -2"),
+    ("capacity of the wrong length", {"capacity": [1, 2]},
+     r"^capacity: expected one capacity per group, shape \(3,\), got \(2,\)"),
+    ("float capacity", {"capacity": 1.5}, r"^capacity: expected an int >= 0"),
+    ("bool capacity", {"capacity": True}, r"^capacity: expected integers, found the boolean"),
+    ("bool in capacity", {"capacity": [1, False, 1]},
+     r"^capacity: expected integers, found the boolean False \(entry 1\)"),
+    ("capacity without groups", {"groups": None, "k": 2},
+     r"^capacity: only with groups"),
+    ("k still checked", {"k": -1}, r"^k: must be an int >= 0"),
+]
+
+
+@pytest.mark.parametrize(("changes", "pattern"), [c[1:] for c in BAD_GROUPS],
+                         ids=[c[0] for c in BAD_GROUPS])
+def test_bad_groups_and_capacity_name_the_key(tmp_path, changes, pattern):
+    path = _write(tmp_path, _grouped(**changes))
+    with pytest.raises(InstanceError, match=pattern):
+        load_instance(path)
+    out = _solve(str(path), "--solver", "csg")
+    assert out.exit_code == 2 and re.search(pattern[1:], out.output), out.output
+
+
+def test_instance_dict_round_trips_groups(tmp_path):
+    f = _functions()[0]
+    groups = np.arange(f.n) % 4
+    problem = Problem(f, k=3, lam=0.5, groups=groups, capacity=[1, 2, 1, 1])
+    data = instance_dict(problem, np.full(f.n, 0.3))
+    assert data["groups"] == groups.tolist() and data["capacity"] == [1, 2, 1, 1]
+    again, _ = load_instance(_write(tmp_path, data))
+    assert again.groups.tolist() == groups.tolist()
+    assert again.capacity.tolist() == [1, 2, 1, 1] and again.k == 3
+    assert "groups" not in instance_dict(Problem(f, k=3), np.full(f.n, 0.3))
+
+
+def test_the_documented_grouped_example_loads(tmp_path):
+    section = DOCS_CLI.read_text()
+    section = section[section.index("## Instance files"):]
+    example = re.search(r"echo '(\{[^']*\})' > robots.json", section, re.S)
+    assert example is not None
+    problem, w = load_instance(_write(tmp_path, json.loads(example.group(1))))
+    assert problem.has_groups and problem.k == problem.capacity.sum()
+    assert w.shape == (problem.n,)
