@@ -27,14 +27,14 @@ from comparisons.learning.data import CostMap, Dataset, make_cost_map, make_data
 from comparisons.learning.losses import ORACLE_LOSSES
 from comparisons.learning.metrics import check_decide, evaluate
 from comparisons.learning.models import make_model
-from comparisons.learning.scenarios import make_scenario
+from comparisons.learning.scenarios import MULTI_ROBOT, make_scenario
 from comparisons.learning.training import History, predict, train, validation_value
 from relax import TabularFunction
 from solvers import Problem, make
 
 __all__ = ["E1_COST_LEVELS", "E2_BOUNDARY", "REFERENCES", "SCALES", "best_scale", "e1_algorithms",
            "e1_cost_sweep", "e2_ground_truth", "e2_qualitative", "e3_cell", "loss_of",
-           "setting"]
+           "multi_robot_args", "setting"]
 
 Record = dict[str, Any]
 
@@ -79,7 +79,7 @@ def e1_algorithms(instances: int = 200, n: int = 15, k: int = 5, lam: float = 1.
     opts = {} if tau is None else {"tau": tau}
     for i in range(instances):
         scenario = make_scenario(kind, n=n, seed=seed * 100_003 + i)
-        problem = Problem(scenario.f, k=k, lam=lam)
+        problem = scenario.problem(k=k, lam=lam)
         rng = np.random.default_rng(seed * 100_003 + i)
         value = scenario.f.gains(torch.zeros(n, dtype=torch.float64))
         w = torch.from_numpy(rng.uniform(0.2, 0.8, n)) * value + 0.05
@@ -126,7 +126,7 @@ def e1_cost_sweep(levels: tuple[float, ...] = E1_COST_LEVELS, instances: int = 1
     records = []
     for i in range(instances):
         scenario = make_scenario(kind, n=n, seed=seed * 100_003 + i)
-        problem = Problem(scenario.f, k=k, lam=lam)
+        problem = scenario.problem(k=k, lam=lam)
         value = scenario.f.gains(torch.zeros(n, dtype=torch.float64))
         jitter = torch.from_numpy(np.random.default_rng([seed, i]).uniform(0.75, 1.25, n))
         dcsg = make("dcsg", problem, **opts).eval()
@@ -235,10 +235,20 @@ def e2_qualitative(n_train: int = 200, noise: float = 0.25, z_max: float = 8.0,
 # ---------------------------------------------------------------------------- E3
 @functools.lru_cache(maxsize=16)
 def setting(kind: str, n: int, k: int, lam: float, d: int, degree: int, noise: float,
-            instance_seed: int) -> tuple[Problem, CostMap]:
-    """The scenario's problem and calibrated cost map (cached: calibration takes seconds)."""
-    scenario = make_scenario(kind, n=n, seed=instance_seed)
-    problem = Problem(scenario.f, k=k, lam=lam)
+            instance_seed: int, robots: int | None = None, routes_per_robot: int | None = None,
+            task_value: str | None = None) -> tuple[Problem, CostMap]:
+    """The scenario's problem (its constraint included: the partition matroid of
+    ``multi-robot``) and calibrated cost map (cached: calibration takes seconds).
+
+    ``robots``, ``routes_per_robot`` and ``task_value`` apply to ``multi-robot`` only
+    (ignored for the other kinds); there ``n`` must be ``robots x routes_per_robot``.
+    """
+    if kind == MULTI_ROBOT:
+        scenario = make_scenario(kind, n=n, seed=instance_seed, robots=robots,
+                                 routes_per_robot=routes_per_robot, task_value=task_value)
+    else:
+        scenario = make_scenario(kind, n=n, seed=instance_seed)
+    problem = scenario.problem(k=k, lam=lam)
     return problem, make_cost_map(problem, d=d, degree=degree, noise=noise, seed=instance_seed)
 
 
@@ -265,6 +275,16 @@ def best_scale(problem: Problem, w_val: torch.Tensor, w_hat_val: torch.Tensor,
     return max(sorted(SCALES, key=lambda c: abs(math.log(c))), key=lambda c: values[c])
 
 
+def multi_robot_args(params: dict[str, Any]) -> tuple[int | None, int | None, str | None]:
+    """:func:`setting`'s multi-robot arguments ``(robots, routes_per_robot, task_value)``
+    from a cell's parameters (``None`` for the other kinds: one cache entry per instance,
+    whatever those parameters say; the defaults 4, 5, ``"coverage"`` where absent)."""
+    if params.get("kind") != MULTI_ROBOT:
+        return None, None, None
+    return (int(params.get("robots", 4)), int(params.get("routes_per_robot", 5)),
+            str(params.get("task_value", "coverage")))
+
+
 def e3_cell(*, n_train: int, model: str = "nn1", solver: str = "mse",
             solver_options: dict[str, Any] | None = None, seed: int = 0, kind: str = "coverage",
             n: int = 15, k: int = 5, lam: float = 1.0, d: int = 6, degree: int = 4,
@@ -274,6 +294,7 @@ def e3_cell(*, n_train: int, model: str = "nn1", solver: str = "mse",
             loss: str = "auto", oracle_solver: str = "csg",
             problem: Problem | None = None, samples: dict[str, Any] | None = None,
             val_fraction: float = 0.2, test_fraction: float = 0.2,
+            robots: int = 4, routes_per_robot: int = 5, task_value: str = "coverage",
             return_predictions: bool = False) -> Record:
     """E3: train one predictor (or build a reference) and score its test decisions.
 
@@ -293,6 +314,10 @@ def e3_cell(*, n_train: int, model: str = "nn1", solver: str = "mse",
     optional ``w_mean`` and ``split``) replace the scenario and cost map; the splits come
     from ``split`` or ``val_fraction``/``test_fraction``, and ``kind``, ``n``, ``k``,
     ``lam``, ``d``, ``degree``, ``noise``, ``n_val``, ``n_test`` do not apply.
+    ``kind = "multi-robot"``: ``robots`` robots with ``routes_per_robot`` routes each and
+    the task value ``task_value``; ``n`` must be their product, and the problem carries
+    the partition matroid (one route per robot), so training, validation, the decisions
+    and ``S*`` (exact over the feasible sets) are all under it.
     Decisions use the rule ``decide``; the record's metrics are those of
     :func:`comparisons.learning.metrics.evaluate` on the test split's expected costs. With
     ``return_predictions`` the record also holds ``predictions``: float64 arrays ``w_hat``,
@@ -310,7 +335,10 @@ def e3_cell(*, n_train: int, model: str = "nn1", solver: str = "mse",
                          "neither (a built-in scenario)")
     if problem is None:
         problem, cost_map = setting(kind, n, k, float(lam), d, degree, float(noise),
-                                    instance_seed)
+                                    instance_seed, *multi_robot_args(
+                                        {"kind": kind, "robots": robots,
+                                         "routes_per_robot": routes_per_robot,
+                                         "task_value": task_value}))
         data = make_dataset(cost_map, n_train, n_val=n_val, n_test=n_test, seed=seed)
     else:
         data = Dataset.from_arrays(**samples, val_fraction=val_fraction,
@@ -351,6 +379,8 @@ def e3_cell(*, n_train: int, model: str = "nn1", solver: str = "mse",
         "experiment": "E3", "kind": kind, "model": model, "loss": loss, "solver": solver,
         **({"oracle_solver": oracle_solver} if oracle else {}),
         "n_train": n_train, "seed": seed, "instance_seed": instance_seed, "noise": noise,
+        **({"robots": robots, "routes_per_robot": routes_per_robot, "task_value": task_value}
+           if kind == MULTI_ROBOT else {}),
         **report.as_dict(), "scale": scale,
         "train_seconds": history.train_seconds, "forward_ms": history.forward_ms,
         "backward_ms": history.backward_ms, "best_epoch": history.best_epoch,

@@ -11,9 +11,13 @@ training loss: ``"auto"`` (the one the solver implies: MSE, DOL, none for refere
 or an oracle loss (``spo+``, ``pfyl``, ``nce``, ``ltr-listwise``, ``ltr-pairwise``) that
 trains through the discrete ``oracle_solver`` (csg, greedy or exact) whatever the solver
 axis says: its cells are labelled by the loss on the solver column, once per
-combination of the other axes, with ``[loss_options.NAME]`` as options. Unknown keys,
-wrong types and unknown solvers are :class:`ConfigError` naming the key, raised before
-anything runs.
+combination of the other axes, with ``[loss_options.NAME]`` as options.
+``kind = "multi-robot"`` is the partition-matroid scenario: ``robots`` robots with
+``routes_per_robot`` candidate routes each, one route per robot, on the task value
+``task_value`` (``coverage`` or ``probabilistic``); its cells' ``n`` and ``k`` follow
+(``robots x routes_per_robot`` and ``robots``), and every solver, deciding rule and
+oracle on its axes must support the constraint. Unknown keys, wrong types and unknown
+solvers are :class:`ConfigError` naming the key, raised before anything runs.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ from comparisons.learning.experiments import REFERENCES, loss_of
 from comparisons.learning.losses import ORACLE_LOSSES, make_loss, make_oracle
 from comparisons.learning.metrics import check_decide
 from comparisons.learning.models import MODELS, model_factory
-from comparisons.learning.scenarios import KINDS
+from comparisons.learning.scenarios import KINDS, MULTI_ROBOT, TASK_VALUES
 from solvers import available, get
 from solvers.options import parse_options
 
@@ -77,11 +81,17 @@ CELL_KEYS: dict[str, tuple[type, Any]] = {
     "data": (str, ""),
     "val_fraction": (float, 0.2),
     "test_fraction": (float, 0.2),
+    "robots": (int, 4),
+    "routes_per_robot": (int, 5),
+    "task_value": (str, "coverage"),
 }
 # Keys added after runs were stored: at these values they stay out of a cell's identity,
 # so the cells (and resumes) of earlier runs keep their keys.
 _LATER_KEYS: dict[str, Any] = {"loss": "auto", "oracle_solver": "csg", "instance": "",
-                               "data": "", "val_fraction": 0.2, "test_fraction": 0.2}
+                               "data": "", "val_fraction": 0.2, "test_fraction": 0.2,
+                               "robots": 4, "routes_per_robot": 5, "task_value": "coverage"}
+# The multi-robot kind's own keys (its cells' n and k follow from them).
+_MULTI_ROBOT_KEYS = ("robots", "routes_per_robot", "task_value")
 # Keys that shape how a run executes, not what it computes (excluded from the identity).
 RUN_KEYS: dict[str, tuple[type, Any]] = {
     "name": (str, "sweep"),
@@ -184,12 +194,39 @@ class SweepConfig:
 
 def _normalized(params: dict[str, Any]) -> dict[str, Any] | None:
     """One grid combination as the cell it runs (``None``: a pairing that runs nothing)."""
+    params = _scenario_normalized(params)
     loss = params.get("loss", "auto")
     if loss in ORACLE_LOSSES:
         return {**params, "solver": loss}
     if loss != "auto" and loss != loss_of(params["solver"]):
         return None
     return {**params, "loss": "auto", "oracle_solver": _LATER_KEYS["oracle_solver"]}
+
+
+def _scenario_normalized(params: dict[str, Any]) -> dict[str, Any]:
+    """A multi-robot cell's ``n`` and ``k`` follow from its robots and routes; the other
+    kinds' cells hold the multi-robot keys at their defaults (they do not apply, so they
+    neither multiply those cells nor change their keys)."""
+    if "kind" not in params:
+        return params
+    if params["kind"] == MULTI_ROBOT and not params.get("instance"):
+        robots = params.get("robots", _LATER_KEYS["robots"])
+        routes = params.get("routes_per_robot", _LATER_KEYS["routes_per_robot"])
+        return {**params, "n": robots * routes, "k": robots}
+    return {**params, **{key: _LATER_KEYS[key] for key in _MULTI_ROBOT_KEYS if key in params}}
+
+
+def multi_robot_sizes(grid: dict[str, list[Any]]) -> list[int]:
+    """The ground-set sizes of the grid's multi-robot cells (empty without that kind)."""
+    if MULTI_ROBOT not in grid.get("kind", []):
+        return []
+    return sorted({r * p for r in grid["robots"] for p in grid["routes_per_robot"]})
+
+
+def scenario_sizes(grid: dict[str, list[Any]]) -> list[int]:
+    """Every ground-set size a built-in scenario of the grid has."""
+    plain = grid["n"] if any(kind != MULTI_ROBOT for kind in grid["kind"]) else []
+    return sorted(set(plain) | set(multi_robot_sizes(grid)))
 
 
 def preset_names() -> list[str]:
@@ -273,41 +310,118 @@ def load_config(source: str | Path | None = None, overrides: dict[str, Any] | No
     for key in ("instance", "data"):  # absolute: workers and reports may run elsewhere
         grid[key] = [str(Path(p).resolve()) if p else p for p in grid[key]]
     own = _check_own_data(grid)
+    _check_multi_robot(grid, raw, own)
     _check_values(grid, own)
-    _check_compatibility(grid, solver_options, own)
     solver_grid = _validate_solver_grid(solver_grid_raw, grid)
+    _check_compatibility(grid, solver_options, own, solver_grid)
     config = SweepConfig(grid=grid, solver_options=solver_options, run=run,
                          solver_grid=solver_grid, loss_options=loss_options)
-    _check_losses(config, [p.n for p in own] if own else grid["n"])
+    _check_losses(config, [p.n for p in own] if own else scenario_sizes(grid))
+    _check_constraint_rules(config, own)
     return config
 
 
 def _check_compatibility(grid: dict[str, list[Any]],
                          solver_options: dict[str, dict[str, Any]],
-                         own: list[Any] | None = None) -> None:
-    """Every solver on the axis accepts every scenario kind's function (``concave`` needs a
-    concave relaxation, which weighted coverage and facility location lack): built once
-    on a small instance of each kind, so a mismatch is a usage error, not failed cells."""
+                         own: list[Any] | None = None,
+                         solver_grid: dict[str, dict[str, list[Any]]] | None = None) -> None:
+    """Every solver on the axis accepts every scenario kind's problem (``concave`` needs a
+    concave relaxation, which weighted coverage and facility location lack; a
+    ``multi-robot`` problem needs a solver that supports its groups): built once on a
+    small instance of each kind (of each task value for ``multi-robot``), so a mismatch is
+    a usage error naming the solver, not failed cells. A ``[solver_grid.NAME]`` table
+    that leaves a kind or task value out of a solver's cells spares it that check."""
     import warnings
 
-    from comparisons.learning.scenarios import make_scenario
     from relax import NotSupportedError
-    from solvers import Problem, make
+    from solvers import make
 
     names = [s for s in grid["solver"] if s in available()]
-    functions = ([("instance", p.f) for p in own] if own else
-                 [(kind, make_scenario(kind, n=min(grid["n"]), seed=0).f)
-                  for kind in grid["kind"]])
-    for kind, f in functions:
+    for kind, task_value, problem in _probe_problems(grid, own):
         for name in names:
+            narrow = (solver_grid or {}).get(name, {})
+            if kind not in narrow.get("kind", [kind]) or (
+                    task_value is not None
+                    and task_value not in narrow.get("task_value", [task_value])):
+                continue
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    make(name, Problem(f, k=min(grid["k"]) or 1, lam=1.0),
-                         **solver_options.get(name, {}))
+                    make(name, problem, **solver_options.get(name, {}))
             except NotSupportedError as err:
-                raise ConfigError(f"solver: {name!r} cannot run on kind {kind!r} "
-                                  f"({type(f).__name__}): {err}") from None
+                what = f"kind {kind!r}" + (f" with task_value {task_value!r}"
+                                           if task_value is not None else "")
+                raise ConfigError(f"solver: {name!r} cannot run on {what} "
+                                  f"({type(problem.f).__name__}): {err}") from None
+
+
+def _probe_problems(grid: dict[str, list[Any]], own: list[Any] | None
+                    ) -> list[tuple[str, str | None, Any]]:
+    """``(kind, task_value, problem)``: one small problem per kind of the grid (per task
+    value for ``multi-robot``, with its groups), or your own problems."""
+    from comparisons.learning.scenarios import make_scenario
+    from solvers import Problem
+
+    if own:
+        return [("instance", None, p) for p in own]
+    out: list[tuple[str, str | None, Any]] = []
+    for kind in grid["kind"]:
+        if kind == MULTI_ROBOT:
+            for task_value in grid["task_value"]:
+                scenario = make_scenario(kind, seed=0, robots=min(grid["robots"]),
+                                         routes_per_robot=min(grid["routes_per_robot"]),
+                                         task_value=task_value)
+                out.append((kind, task_value, scenario.problem(lam=1.0)))
+        else:
+            f = make_scenario(kind, n=min(grid["n"]), seed=0).f
+            out.append((kind, None, Problem(f, k=min(grid["k"]) or 1, lam=1.0)))
+    return out
+
+
+def _check_multi_robot(grid: dict[str, list[Any]], raw: dict[str, Any],
+                       own: list[Any]) -> None:
+    """The multi-robot keys: valid values, given only where that kind is on the axis,
+    and no ``n`` or ``k`` for a grid of multi-robot cells only (they follow from
+    ``robots`` and ``routes_per_robot``)."""
+    for key in ("robots", "routes_per_robot"):
+        for v in grid[key]:
+            if v < 1:
+                raise ConfigError(f"{key}: must be >= 1, got {v}")
+    for v in grid["task_value"]:
+        if v not in TASK_VALUES:
+            raise ConfigError(f"task_value: expected one of {', '.join(TASK_VALUES)} (the "
+                              f"multi-robot kind's task value), got {v!r}")
+    multi = MULTI_ROBOT in grid["kind"] and not own
+    if not multi:
+        given = [key for key in _MULTI_ROBOT_KEYS if key in raw]
+        if given:
+            raise ConfigError(f"{given[0]}: applies to kind {MULTI_ROBOT!r} only (kind: "
+                              f"{', '.join(grid['kind'])})")
+        return
+    if all(kind == MULTI_ROBOT for kind in grid["kind"]):
+        for key in ("n", "k"):
+            if key in raw:
+                raise ConfigError(f"{key}: does not apply to kind {MULTI_ROBOT!r}: its n is "
+                                  "robots x routes_per_robot and k = robots (one route per "
+                                  f"robot); drop {key}")
+
+
+def _check_constraint_rules(config: SweepConfig, own: list[Any]) -> None:
+    """On a multi-robot grid, the discrete rules every cell runs support its groups:
+    CSG (the cost map's calibration and the seed's metric), the deciding rules, the
+    oracle of an oracle loss, and ``exact`` (the reference ``S*``)."""
+    if own or MULTI_ROBOT not in config.grid["kind"]:
+        return
+    needed = [("csg", "the cost map's calibration")]
+    needed += [(rule, "decide") for rule in config.grid["decide"]]
+    if any(loss in ORACLE_LOSSES for loss in config.grid["loss"]):
+        needed += [(name, "oracle_solver") for name in config.grid["oracle_solver"]]
+    needed.append(("exact", "the reference decision S*"))
+    for name, role in needed:
+        if not get(name).supports_groups:
+            key = role if role in ("decide", "oracle_solver") else "kind"
+            raise ConfigError(f"{key}: {name!r} ({role}) does not support the "
+                              f"partition-matroid constraint of kind {MULTI_ROBOT!r} yet")
 
 
 def _validate_loss_options(table: Any) -> dict[str, dict[str, Any]]:
@@ -435,7 +549,7 @@ def _check_values(grid: dict[str, list[Any]], own: list[Any] | None = None) -> N
             raise ConfigError(f"solver: {s!r} is not 'mse', a reference or a differentiable "
                               f"solver; choose from mse, {', '.join(REFERENCES)}, "
                               f"{', '.join(differentiable)}")
-    largest = max(p.n for p in own) if own else max(grid["n"])
+    largest = max(p.n for p in own) if own else max(scenario_sizes(grid))
     for rule in grid["decide"]:
         try:
             check_decide(rule, largest)

@@ -53,7 +53,7 @@ def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
     """
     import torch
 
-    from comparisons.learning.experiments import e3_cell, loss_of, setting
+    from comparisons.learning.experiments import e3_cell, loss_of, multi_robot_args, setting
     from comparisons.tooling.instances import instance_dict
 
     params = dict(cell["params"])
@@ -84,7 +84,8 @@ def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
                 problem, cost_map = setting(params["kind"], params["n"], params["k"],
                                             float(params["lam"]), params["d"],
                                             params["degree"], float(params["noise"]),
-                                            params["instance_seed"])
+                                            params["instance_seed"],
+                                            *multi_robot_args(params))
                 # The instance's costs: the expected costs at the mean context z = 0.
                 w0 = cost_map.mean(np.zeros((1, cost_map.d)))[0]
             extra = {"predictions": record["predictions"],
@@ -116,6 +117,11 @@ def instance_file_name(params: dict[str, Any]) -> str:
     """The file under ``RUN_DIR/instances/`` of a cell's instance (one per instance)."""
     if params.get("instance"):
         return Path(params["instance"]).stem + ".json"
+    if params["kind"] == "multi-robot":  # robots x routes per robot, its task value
+        return (f"multi-robot-{params['task_value']}-robots{params['robots']}"
+                f"-routes{params['routes_per_robot']}-lam{params['lam']:g}-d{params['d']}"
+                f"-degree{params['degree']}-noise{params['noise']:g}"
+                f"-instance{params['instance_seed']}.json")
     return (f"{params['kind']}-n{params['n']}-k{params['k']}-lam{params['lam']:g}"
             f"-d{params['d']}-degree{params['degree']}-noise{params['noise']:g}"
             f"-instance{params['instance_seed']}.json")
