@@ -15,6 +15,24 @@ which keeps ``s`` in ``[0, 1]^n`` and ``sum(s) <= k``. Without noise, as ``tau -
 each step is CSG's argmax and ``s_k`` is CSG's 0/1 selection. With ``f.gains`` in closed
 form a step costs one gains evaluation, O(nnz), instead of the seed's 2^n enumeration.
 
+**Partition matroids** (``Problem(groups=, capacity=)``): each coordinate's move is
+scaled by what its group ``r(j)`` may still take, ``rho_j = clip(c_r - sum_{i in r} s_i,
+0, 1)``. ``F`` is affine in each coordinate, so moving ``s_j`` by ``rho_j (1 - s_j)``
+changes ``G`` by exactly ``rho_j d_j``; the step is
+
+    p = softmax((rho * d ++ [0] + G) / tau),   s_{i+1} = s_i + p[:n] * rho * (1 - s_i),
+
+and a group's sum grows by ``rho_r sum_{j in r} p_j (1 - s_j) <= rho_r <= room_r``: every
+group stays within its capacity (and ``s`` in ``[0, 1]^n``, ``sum(s) <= k``). At 0/1
+points ``rho`` is 1 in groups with room and 0 in full ones, whose elements then score 0
+and do not move, like the stop branch: the noiseless ``tau -> 0`` limit (and ``hard``
+without noise) is CSG on the matroid. ``hard`` moves the one-hot choice times ``rho``.
+The clip's derivative is torch's: 1 on the closed interval ``[0, 1]``, 0 outside (the
+clip at 0 only absorbs rounding). The recorded :func:`unroll` and the torch engine
+support groups (its backward carries the terms through ``rho``); the compiled kernels
+do not, so grouped problems take the torch path (``docs/concepts.md``, "Partition
+matroids").
+
 The forward runs without an autograd graph and the backward goes through the ``k``
 steps by hand (one autograd Function over two engines: the batched torch path and, for
 weighted coverage on CPU, compiled kernels), with ``f.gains_vjp`` for the gains' derivative
@@ -89,6 +107,7 @@ class DifferentiableCSG(Solver):
     name = "dcsg"
     description = "D-CSG: CSG unrolled with Gumbel-softmax over the multilinear extension (seed)"
     differentiable = True
+    supports_groups = True
 
     @dataclasses.dataclass(frozen=True)
     class Options:
@@ -130,10 +149,12 @@ class DifferentiableCSG(Solver):
         s = torch.zeros_like(w)
         stop = torch.zeros(w.shape[:-1] + (1,), dtype=w.dtype, device=w.device)
         iterates, probabilities = [s], []
+        grouped = self.problem.has_groups
         with torch.no_grad(), flush_denormals():
             for i in range(self.problem.budget):
+                rho = _room_factor(self.problem, s) if grouped else None
                 s, p, _ = _step(f.gains(s, check=False), s, penalty, stop, tau, hard,
-                                None if noise is None else noise[i])
+                                None if noise is None else noise[i], rho)
                 iterates.append(s)
                 probabilities.append(p)
         return Trajectory(iterates, probabilities)
@@ -169,12 +190,25 @@ class DifferentiableCSG(Solver):
         return [gumbel_noise(self.random(shape, w)) for _ in range(self.problem.budget)]
 
 
+def _room_factor(problem: Problem, s: torch.Tensor) -> torch.Tensor:
+    """``rho_j = clip(c_r - sum_{i in r} s_i, 0, 1)`` for each element's group ``r``:
+    the fraction of ``1 - s_j`` a step may add without overfilling the group."""
+    return problem.room(s).clamp(0, 1)
+
+
 def _step(gains: torch.Tensor, s: torch.Tensor, penalty: torch.Tensor, stop: torch.Tensor,
-          tau: float, hard: bool, noise: torch.Tensor | None
+          tau: float, hard: bool, noise: torch.Tensor | None, rho: torch.Tensor | None = None
           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One D-CSG step from the gains at ``s``: ``(s_next, p, q)``, ``q`` the choice used."""
+    """One D-CSG step from the gains at ``s``: ``(s_next, p, q)``, ``q`` the choice used.
+
+    ``rho`` (groups, :func:`_room_factor`): each move and gain scaled by its group's room.
+    """
     rest = torch.rsub(s, 1)  # 1 - s, without the Python operator wrapper (hot loop)
-    logits = torch.cat([gains - penalty * rest, stop], dim=-1)
+    if rho is None:
+        logits = torch.cat([gains - penalty * rest, stop], dim=-1)
+    else:
+        logits = torch.cat([rho * (gains - penalty * rest), stop], dim=-1)
+        rest = rho * rest  # the move's scale: s' = s + q rho (1 - s)
     if noise is not None:
         logits = logits + noise
     p = torch.softmax(logits / tau, dim=-1)
@@ -206,16 +240,41 @@ def _step_in_place(gains: torch.Tensor, s: torch.Tensor, penalty: torch.Tensor, 
     return torch.addcmul(s, q[..., :-1], rest), rest, p, q
 
 
+def _grouped_step_in_place(gains: torch.Tensor, s: torch.Tensor, penalty: torch.Tensor,
+                           rho: torch.Tensor, tau: float, hard: bool,
+                           noise: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
+    """:func:`_step` with groups, without a graph: ``(s_next, rest, p, q, d)``, ``d`` the
+    unscaled gains ``gains - 2 lam w (1 - s)`` (the backward's derivative in ``rho``)."""
+    rest = torch.rsub(s, 1)
+    d = torch.addcmul(gains, penalty, rest, value=-1)
+    logits = torch.empty(s.shape[:-1] + (s.shape[-1] + 1,), dtype=s.dtype, device=s.device)
+    torch.mul(rho, d, out=logits[..., :-1])
+    logits[..., -1:].zero_()
+    if noise is not None:
+        logits.add_(noise)
+    p = torch.softmax(logits.div_(tau), dim=-1)
+    q = p
+    if hard:
+        q = torch.zeros_like(p).scatter_(-1, p.argmax(-1, keepdim=True), 1.0)
+    return s + q[..., :-1] * (rho * rest), rest, p, q, d
+
+
 def unroll(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
            noise: list[torch.Tensor] | None = None) -> torch.Tensor:
-    """D-CSG recorded by autograd (differentiable to any order): the reference path."""
+    """D-CSG recorded by autograd (differentiable to any order): the reference path.
+
+    With groups each step is scaled by :func:`_room_factor`, differentiated through (the
+    clip's derivative: 1 on ``[0, 1]``, 0 outside)."""
     f = problem.f
     penalty = 2 * problem.lam * w
     s = torch.zeros_like(w)
     stop = torch.zeros(w.shape[:-1] + (1,), dtype=w.dtype, device=w.device)
+    grouped = problem.has_groups
     for i in range(problem.budget):
         gains = f.gains(s, check=False)
-        s, _, _ = _step(gains, s, penalty, stop, tau, hard, None if noise is None else noise[i])
+        rho = _room_factor(problem, s) if grouped else None
+        s, _, _ = _step(gains, s, penalty, stop, tau, hard, None if noise is None else noise[i],
+                        rho)
     return s
 
 
@@ -253,17 +312,26 @@ def _forward_block(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
     penalty = 2 * problem.lam * w
     s = torch.zeros_like(w)
     tape = []
+    grouped = problem.has_groups
     for i in range(problem.budget):
         gains, vjp = f.gains_vjp(s, check=False)
-        s, rest, p, q = _step_in_place(gains, s, penalty, tau, hard,
-                                       None if noise is None else noise[i])
-        tape.append((rest, p, q, vjp))
+        z = None if noise is None else noise[i]
+        if grouped:
+            room = problem.room(s)
+            rho = room.clamp(0, 1)
+            s, rest, p, q, d = _grouped_step_in_place(gains, s, penalty, rho, tau, hard, z)
+            tape.append((rest, p, q, vjp, rho, d, (room >= 0) & (room <= 1)))
+        else:
+            s, rest, p, q = _step_in_place(gains, s, penalty, tau, hard, z)
+            tape.append((rest, p, q, vjp))
     return s, tape
 
 
 def _backward_block(problem: Problem, w: torch.Tensor, grad: torch.Tensor,
                     tape: list[Any], tau: float) -> torch.Tensor:
     """The gradient with respect to ``w`` of one block, through its ``k`` steps."""
+    if problem.has_groups:
+        return _grouped_backward_block(problem, w, grad, tape, tau)
     lam2 = 2 * problem.lam
     penalty = lam2 * w
     gs = grad.to(w.dtype)
@@ -276,6 +344,34 @@ def _backward_block(problem: Problem, w: torch.Tensor, grad: torch.Tensor,
         # gs' = gs (1 - q) + vjp_gains(dz) + 2 lam w dz
         gs_next = vjp(dz).addcmul_(penalty, dz).add_(gs).addcmul_(gs, q[..., :-1], value=-1)
         gw.addcmul_(dz, rest, value=-lam2)
+        gs = gs_next
+    return gw
+
+
+def _grouped_backward_block(problem: Problem, w: torch.Tensor, grad: torch.Tensor,
+                            tape: list[Any], tau: float) -> torch.Tensor:
+    """:func:`_backward_block` with groups. Step ``s' = s + q rho (1 - s)``, logits
+    ``rho d``, ``rho = clip(room, 0, 1)``, ``room_r = c_r - sum_{i in r} s_i``:
+
+        dq = g' rho (1 - s),  dz = p (dq - <p, dq>) / tau,  dd = rho dz,
+        g_rho = dz d + g' q (1 - s)  (kept where 0 <= room <= 1, the clip's derivative),
+        g_s = g' (1 - q rho) + vjp_gains(dd) + 2 lam w dd - sum_{j in r(.)} g_rho_j,
+        g_w += -2 lam dd (1 - s).
+    """
+    lam2 = 2 * problem.lam
+    penalty = lam2 * w
+    gs = grad.to(w.dtype)
+    gw = torch.zeros_like(w)
+    groups, _ = problem.partition_on(w.device)
+    for rest, p, q, vjp, rho, d, inside in reversed(tape):
+        pn, qn = p[..., :-1], q[..., :-1]
+        dq = gs * rho * rest
+        dz = torch.sub(dq, torch.linalg.vecdot(pn, dq).unsqueeze(-1)).mul_(pn).div_(tau)
+        dd = dz * rho
+        g_rho = torch.addcmul(dz * d, gs * qn, rest).mul_(inside)
+        g_room = problem.group_sums(g_rho).index_select(-1, groups)
+        gs_next = vjp(dd).addcmul_(penalty, dd).add_(gs).sub_(gs * qn * rho).sub_(g_room)
+        gw.addcmul_(dd, rest, value=-lam2)
         gs = gs_next
     return gw
 
@@ -397,6 +493,9 @@ def fused_planned(f: Any, rows: int) -> bool:
 
 def fused_obstacle(problem: Problem, w: torch.Tensor) -> str | None:
     """Why the compiled kernels cannot run D-CSG on ``w`` (``None``: they can)."""
+    if problem.has_groups:
+        return ("the problem has groups (a partition matroid), which only the torch path "
+                "supports")
     if not dcsg_fused.available():
         return "numba is not installed"
     if not problem.f.has_coverage_layout:

@@ -58,3 +58,33 @@ def _instance(rng: np.random.Generator, n: int, m: int, density: float, k: int,
     single = f.gains(torch.zeros(n, dtype=F64))
     W = torch.from_numpy(rng.uniform(0.1, 0.9, batch + (n,))) * single
     return Problem(f, k=k, lam=lam), W
+
+
+def _random_groups(rng: np.random.Generator, n: int, sizes: tuple[int, int] = (1, 5)
+                   ) -> np.ndarray:
+    """Each element's group id: consecutive runs of ``sizes[0]..sizes[1]`` elements, in a
+    random order (so groups are not contiguous blocks of indices)."""
+    ids, g = [], 0
+    while len(ids) < n:
+        ids.extend([g] * int(rng.integers(sizes[0], sizes[1] + 1)))
+        g += 1
+    ids = np.asarray(ids[:n])
+    return ids[rng.permutation(n)] if n else ids
+
+
+def _grouped_problem(rng: np.random.Generator, kind: str, n: int = 9, k: int = 4,
+                     batch: tuple[int, ...] = (3,)) -> tuple[Problem, torch.Tensor]:
+    """A small problem with a partition matroid: groups of 1-5 elements, capacities 1 or
+    2 (at random per group), costs a random fraction of each singleton value."""
+    if kind == "coverage":
+        f = relax.WeightedCoverage(rng.random((n, 25)) < 0.3, rng.uniform(0.5, 1.5, 25))
+    elif kind == "probabilistic":
+        P = rng.uniform(0.1, 1.0, (n, 25)) * (rng.random((n, 25)) < 0.4)
+        f = relax.ProbabilisticCoverage(P)
+    else:
+        f = relax.FacilityLocation(rng.random((n, 7)))
+    groups = _random_groups(rng, n)
+    capacity = rng.integers(1, 3, int(groups.max()) + 1)
+    single = f.gains(torch.zeros(n, dtype=F64))
+    W = torch.from_numpy(rng.uniform(0.1, 0.9, batch + (n,))) * single
+    return Problem(f, k=k, lam=0.8, groups=groups, capacity=capacity), W

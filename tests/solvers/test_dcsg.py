@@ -5,11 +5,18 @@ engines (the compiled kernels themselves: test_dcsg_fused.py)."""
 from __future__ import annotations
 
 import itertools
+import math
 
 import numpy as np
 import pytest
 import torch
-from dcsg_checks import _check_fused_against_unroll, _dcsg_problem, _instance
+from dcsg_checks import (
+    _check_fused_against_unroll,
+    _dcsg_problem,
+    _grouped_problem,
+    _instance,
+    _random_groups,
+)
 
 import relax
 from relax import MonteCarlo, ProbabilisticCoverage, TabularFunction, WeightedCoverage
@@ -391,3 +398,291 @@ def test_fused_plan_follows_the_tuning_table():
         True, True, False, False, True, True]
     f.tuning = dataclasses.replace(f.tuning, fused_dense_incidences=4)  # 3 per element
     assert [fused_planned(f, r) for r in (2, 3, 10, 50)] == [True, False, False, False]
+
+
+# ------------------------------------------------------------------ partition matroids
+def grouped_reference(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
+                      noise: list[torch.Tensor] | None = None) -> torch.Tensor:
+    """The grouped D-CSG update written out element by element for one row (float64):
+    gains from F by definition, rho_j = clip(c_r - sum_{i in r} s_i, 0, 1), logits
+    rho_j d_j and a stop logit 0, s_j += p_j rho_j (1 - s_j)."""
+    n, lam = problem.n, problem.lam
+    groups, caps = problem.groups.tolist(), problem.capacity.tolist()
+    s = [0.0] * n
+    for i in range(problem.budget):
+        point = torch.tensor(s, dtype=F64)
+        base = float(problem.f.multilinear(point))
+        room = [c - sum(s[j] for j in range(n) if groups[j] == r) for r, c in enumerate(caps)]
+        rho = [min(1.0, max(0.0, room[groups[j]])) for j in range(n)]
+        logits = []
+        for j in range(n):
+            up = point.clone()
+            up[j] = 1.0
+            gain = float(problem.f.multilinear(up)) - base
+            logits.append(rho[j] * (gain - 2 * lam * float(w[j]) * (1 - s[j])))
+        logits.append(0.0)
+        if noise is not None:
+            logits = [z + float(g) for z, g in zip(logits, noise[i], strict=True)]
+        top = max(logits)
+        expo = [math.exp((z - top) / tau) for z in logits]
+        p = [e / sum(expo) for e in expo]
+        if hard:
+            choice = p.index(max(p))  # the lowest index among ties, as torch's argmax
+            p = [1.0 if j == choice else 0.0 for j in range(n + 1)]
+        s = [s[j] + p[j] * rho[j] * (1 - s[j]) for j in range(n)]
+    return torch.tensor(s, dtype=F64)
+
+
+def constrained_csg(problem: Problem, w: np.ndarray) -> tuple[set[int], float]:
+    """Plain-loop CSG on the partition matroid from f.value: an element is a candidate
+    while its group has room; stop when the best scaled gain is <= 0 (ties to the lowest
+    index). Returns the set and the smallest gap between the two best options (stop
+    included) seen along the way."""
+    n, lam = problem.n, problem.lam
+    groups, caps = problem.groups.tolist(), problem.capacity.tolist()
+    value = lambda S: float(problem.f.value(torch.tensor(  # noqa: E731
+        [1.0 if i in S else 0.0 for i in range(n)], dtype=F64)))
+    S: set[int] = set()
+    min_gap = np.inf
+    while len(S) < problem.k:
+        used = [sum(groups[i] == r for i in S) for r in range(len(caps))]
+        open_ = [e for e in range(n) if e not in S and used[groups[e]] < caps[groups[e]]]
+        if not open_:
+            break
+        base = value(S)
+        scores = [(value(S | {e}) - base - 2 * lam * w[e], e) for e in open_]
+        options = sorted([sc for sc, _ in scores] + [0.0], reverse=True)
+        min_gap = min(min_gap, options[0] - options[1])
+        best, e = max(scores, key=lambda t: (t[0], -t[1]))
+        if best <= 0:
+            break
+        S.add(e)
+    return S, min_gap
+
+
+def grouped_coverage(rng: np.random.Generator, n: int = 8, m: int = 30, k: int | None = None,
+                     lam: float = 1.0, capacity: int | None = None
+                     ) -> tuple[Problem, torch.Tensor]:
+    """coverage_instance with groups of 1-5 elements, capacities 1 or 2 (``None``: at
+    random per group)."""
+    base, w = coverage_instance(rng, n=n, m=m, k=n if k is None else k, lam=lam)
+    groups = _random_groups(rng, n)
+    count = int(groups.max()) + 1
+    caps = rng.integers(1, 3, count) if capacity is None else capacity
+    return Problem(base.f, k=base.k, lam=lam, groups=groups, capacity=caps), w
+
+
+@pytest.mark.parametrize(("hard", "noise"), [(False, False), (False, True), (True, False),
+                                             (True, True)])
+def test_grouped_update_equals_the_written_out_reference(hard: bool, noise: bool) -> None:
+    """Solver (torch engine), unroll and trajectory against the per-element loop."""
+    rng = np.random.default_rng(40)
+    for kind in ("coverage", "facility"):
+        problem, W = _grouped_problem(rng, kind, n=7, k=4, batch=(2,))
+        solver = make("dcsg", problem, tau=0.3, hard=hard, noise=noise, seed=5)
+        assert solver.plan(W) == "torch"
+        steps = make("dcsg", problem, tau=0.3, hard=hard, noise=noise, seed=5)._noise(W)
+        x = solver(W.clone().requires_grad_())
+        ref = torch.stack([grouped_reference(problem, W[r], 0.3, hard,
+                                             [z[r] for z in steps] if noise else None)
+                           for r in range(W.shape[0])])
+        torch.testing.assert_close(x.detach(), ref, rtol=1e-10, atol=1e-12)
+        recorded = unroll(problem, W, 0.3, hard, steps if noise else None)
+        torch.testing.assert_close(recorded, ref, rtol=1e-10, atol=1e-12)
+        path = make("dcsg", problem, tau=0.3, hard=hard, noise=noise, seed=5).train()
+        torch.testing.assert_close(path.trajectory(W).iterates[-1], ref, rtol=1e-10,
+                                   atol=1e-12)
+        assert problem.is_feasible(ref).all()
+        # the constraint binds: some group is at (or near) its capacity
+        assert (problem.room(ref).min(-1).values < 0.05).any()
+
+
+@pytest.mark.parametrize("kind", ["coverage", "probabilistic", "facility"])
+@pytest.mark.parametrize(("hard", "noise"), [(False, False), (True, False), (False, True),
+                                             (True, True)])
+def test_grouped_torch_engine_equals_the_recorded_unroll(kind: str, hard: bool,
+                                                         noise: bool) -> None:
+    rng = np.random.default_rng(41)
+    problem, W = _grouped_problem(rng, kind)
+    for tau in (0.05, 0.7):
+        _check_fused_against_unroll(problem, W, tau, hard, noise, rng)
+
+
+@pytest.mark.parametrize("kind", ["coverage", "probabilistic", "facility"])
+def test_grouped_gradcheck_float64(kind: str) -> None:
+    """The hand-written backward (the solver) and unroll, without and with fixed noise."""
+    rng = np.random.default_rng(42)
+    problem, W = _grouped_problem(rng, kind, n=6, k=4, batch=(2,))
+    w = W.clone().requires_grad_()
+    noise = make("dcsg", problem, seed=1)._noise(W)
+    for fixed in (None, noise):
+        # a fresh solver seeded alike per call: the same noise at every evaluation
+        solve = lambda v, z=fixed: make("dcsg", problem, tau=1.0,  # noqa: E731
+                                        noise=z is not None, seed=1)(v)
+        assert torch.autograd.gradcheck(solve, (w,))
+        assert torch.autograd.gradcheck(lambda v, z=fixed: unroll(problem, v, 1.0, False, z),
+                                        (w,))
+    assert torch.autograd.gradgradcheck(lambda v: make("dcsg", problem, tau=1.0,
+                                                       noise=False)(v), (w[:1],), atol=1e-5)
+
+
+def test_grouped_outputs_are_feasible_in_every_mode() -> None:
+    """Random instances (groups of 1-5, capacities 1, 2 or mixed, batches): every output
+    in train and eval mode, hard or soft, float32 or float64, respects every group."""
+    rng = np.random.default_rng(43)
+    checked = 0
+    for t in range(60):
+        n = int(rng.integers(4, 13))
+        problem, w = grouped_coverage(rng, n=n, k=int(rng.integers(1, n + 1)),
+                                      capacity=[1, 2, None][t % 3])
+        W = w * torch.from_numpy(rng.uniform(0.5, 1.5, ((2, 3), (4,))[t % 2] + (n,)))
+        tau = [1e-3, 0.1, 1.0][t % 3]
+        for hard, train, dtype in itertools.product((False, True), (False, True),
+                                                    (torch.float32, F64)):
+            solver = make("dcsg", problem, tau=tau, hard=hard, seed=t).train(train)
+            x = solver(W.to(dtype))
+            assert x.shape == W.shape and x.dtype == dtype
+            assert problem.is_feasible(x).all(), (t, hard, train, dtype)
+            if dtype == F64:  # tight: rounding only
+                assert (x >= 0).all() and (x <= 1).all()
+                sums = problem.group_sums(x)
+                assert (sums <= problem.capacity.to(F64) + 1e-12).all()
+                assert (x.sum(-1) <= problem.k + 1e-12).all()
+            if hard:
+                assert set(x.unique().tolist()) <= {0.0, 1.0}
+            checked += 1
+    assert checked == 480
+
+
+def test_grouped_low_temperature_reproduces_constrained_csg() -> None:
+    """Noiseless tau = 1e-3 against the plain-loop constrained CSG on 300 instances;
+    hard mode without noise is that CSG exactly wherever no two options tie."""
+    rng = np.random.default_rng(44)
+    agree = agree_hard = clear = 0
+    trials = 300
+    for t in range(trials):
+        lam = [0.0, 0.5, 1.0, 3.0][t % 4]
+        problem, w = grouped_coverage(rng, n=8, m=30, k=int(rng.integers(1, 7)), lam=lam,
+                                      capacity=[1, 2, None][t % 3])
+        S, gap = constrained_csg(problem, w.numpy())
+        x = make("dcsg", problem, tau=1e-3, noise=False)(w)
+        chosen = set(torch.nonzero(x >= 0.5).flatten().tolist())
+        agree += chosen == S
+        hard = make("dcsg", problem, tau=0.1, hard=True, noise=False)(w)
+        agree_hard += set(torch.nonzero(hard).flatten().tolist()) == S
+        if gap > 1e-2:
+            clear += 1
+            assert chosen == S, (t, chosen, S)
+    print(f"\ngrouped tau=1e-3 agreement with constrained CSG: {agree}/{trials} = "
+          f"{agree / trials:.3f}; hard: {agree_hard}/{trials}; clear gaps: {clear}")
+    assert clear >= 0.8 * trials
+    assert agree >= 0.95 * trials
+    assert agree_hard == trials
+
+
+def grouped_ratios(trials: int = 200, seed: int = 45) -> np.ndarray:
+    """relaxed(D-CSG) / g(constrained CSG) at the default tau in eval mode (instances
+    with g > 0), on coverage_instance-sized problems with groups."""
+    rng = np.random.default_rng(seed)
+    ratios = []
+    for t in range(trials):
+        problem, w = grouped_coverage(rng, n=15, m=60, k=5, capacity=[1, 2, None][t % 3])
+        S, _ = constrained_csg(problem, w.numpy())
+        csg = float(problem.value(torch.tensor([float(i in S) for i in range(15)],
+                                               dtype=F64), w))
+        if csg <= 0:
+            continue
+        x = make("dcsg", problem).eval()(w)
+        ratios.append(float(problem.relaxed(x, w)) / csg)
+    return np.asarray(ratios)
+
+
+def test_grouped_relaxed_objective_against_constrained_csg() -> None:
+    ratios = grouped_ratios()
+    q = np.quantile(ratios, [0.0, 0.05, 0.5, 1.0])
+    print(f"\ngrouped relaxed/CSG over {len(ratios)} instances: min {q[0]:.4f}, "
+          f"5% {q[1]:.4f}, median {q[2]:.4f}, max {q[3]:.4f}")
+    assert len(ratios) >= 190
+    assert np.isfinite(ratios).all()
+    assert np.median(ratios) >= 0.9  # measured ~1; a broken constraint or step moves it
+
+
+def test_a_group_that_never_binds_changes_nothing() -> None:
+    """One group with capacity k + 1: its room stays above 1, so rho = 1 at every step
+    and D-CSG (values and gradients, every mode) is the one without groups."""
+    rng = np.random.default_rng(46)
+    base, w = coverage_instance(rng, n=10, m=40, k=4)
+    loose = Problem(base.f, k=4, lam=base.lam, groups=np.zeros(10, dtype=int), capacity=5)
+    W = (w * torch.from_numpy(rng.uniform(0.5, 1.5, (3, 10))))
+    probe = torch.from_numpy(rng.standard_normal(W.shape))
+    for hard, noise in itertools.product((False, True), (False, True)):
+        out = []
+        for problem in (base, loose):
+            wr = W.clone().requires_grad_()
+            x = make("dcsg", problem, tau=0.2, hard=hard, noise=noise, seed=2,
+                     fused=False)(wr)
+            (g,) = torch.autograd.grad((x * probe).sum(), wr)
+            out.append((x, g))
+        torch.testing.assert_close(out[1][0], out[0][0], rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(out[1][1], out[0][1], rtol=1e-10, atol=1e-12)
+
+
+def test_capacity_zero_groups_stay_empty_and_tight_groups_fill() -> None:
+    rng = np.random.default_rng(47)
+    base, w = coverage_instance(rng, n=8, m=30, k=8, lam=0.0)  # every gain positive
+    groups = np.array([0, 0, 1, 1, 1, 2, 2, 2])
+    problem = Problem(base.f, k=8, lam=0.0, groups=groups, capacity=[0, 1, 2])
+    assert problem.budget == 3
+    for hard in (False, True):
+        wr = w.clone().requires_grad_()
+        x = make("dcsg", problem, tau=1e-3, hard=hard, noise=False)(wr)
+        assert torch.equal(x[:2].detach(), torch.zeros(2, dtype=F64))
+        sums = problem.group_sums(x.detach())
+        # lam = 0: CSG fills every group to capacity, and so does the low-tau relaxation
+        # (at a larger tau, mass split between groups lowers rho and some is left)
+        torch.testing.assert_close(sums, torch.tensor([0.0, 1.0, 2.0], dtype=F64),
+                                   atol=1e-6, rtol=0)
+        (g,) = torch.autograd.grad(x.sum(), wr)
+        assert torch.isfinite(g).all()
+
+
+def test_grouped_batches_dtypes_and_trajectory() -> None:
+    rng = np.random.default_rng(48)
+    problem, w = grouped_coverage(rng, n=10, m=40, k=5, capacity=1)
+    W = w * torch.from_numpy(rng.uniform(0.5, 1.5, (2, 3, 10)))
+    solver = make("dcsg", problem, tau=0.3, noise=False)
+    out = solver(W)
+    for i, j in itertools.product(range(2), range(3)):
+        torch.testing.assert_close(out[i, j], solver(W[i, j]), rtol=1e-12, atol=1e-12)
+    low = solver(W.float())
+    assert low.dtype == torch.float32 and problem.is_feasible(low).all()
+    torch.testing.assert_close(low.double(), out, atol=1e-4, rtol=0)
+    path = make("dcsg", problem, tau=0.3, seed=4).train().trajectory(W)
+    assert len(path.iterates) == problem.budget + 1
+    previous = torch.zeros(2, 3, problem.num_groups, dtype=F64)
+    for s, p in zip(path.iterates[1:], path.probabilities, strict=True):
+        sums = problem.group_sums(s)
+        assert (sums >= previous - 1e-15).all() and (sums <= 1 + 1e-12).all()
+        torch.testing.assert_close(p.sum(-1), torch.ones(2, 3, dtype=F64))
+        previous = sums
+
+
+def test_grouped_routing_refuses_the_compiled_kernels() -> None:
+    """Groups take the torch path; fused=True says why; Monte Carlo gains the recorded
+    path, feasible too; never the unconstrained problem."""
+    rng = np.random.default_rng(49)
+    problem, W = _grouped_problem(rng, "coverage")
+    why = fused_obstacle(problem, W)
+    assert why is not None and "groups" in why
+    assert make("dcsg", problem).plan(W) == "torch"
+    with pytest.raises(ValueError, match=r"fused: .*groups"):
+        make("dcsg", problem, fused=True)(W)
+    free = Problem(problem.f, k=problem.k, lam=problem.lam)
+    assert not torch.allclose(make("dcsg", problem, noise=False)(W),
+                              make("dcsg", free, noise=False)(W))
+    mc = Problem(MonteCarlo(problem.f, samples=64, generator=0), k=problem.k,
+                 lam=problem.lam, groups=problem.groups, capacity=problem.capacity)
+    recorded = make("dcsg", mc, tau=0.5, seed=0).train()
+    assert recorded.plan(W) == "recorded"
+    x = recorded(W.clone().requires_grad_())
+    assert x.grad_fn is not None and mc.is_feasible(x).all()
