@@ -58,3 +58,17 @@ def assert_close_mc(est: torch.Tensor, ref: torch.Tensor, est_se: torch.Tensor,
 
 def mean_se(samples: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return samples.mean(0), samples.std(0) / samples.shape[0] ** 0.5
+
+
+def with_groups(problem: Problem, groups: list[int], capacity: int | list[int] = 1,
+                k: int | None = None) -> Problem:
+    """``problem`` with a partition matroid (``k`` defaults to ``problem.k``)."""
+    return Problem(problem.f, k=problem.k if k is None else k, lam=problem.lam,
+                   groups=groups, capacity=capacity)
+
+
+def group_sums(y: torch.Tensor, groups: list[int]) -> torch.Tensor:
+    """``(..., G)`` the sum of ``y`` over each group, by a plain loop."""
+    ids = sorted(set(groups))
+    return torch.stack([y[..., [e for e, r in enumerate(groups) if r == g]].sum(-1)
+                        for g in ids], dim=-1)

@@ -18,7 +18,7 @@ import torch
 
 import relax
 from solvers import Problem, make
-from solvers.discrete import greedy_select, lazy_cost_scaled_greedy
+from solvers.discrete import count_feasible_sets, greedy_select, lazy_cost_scaled_greedy
 
 KINDS = ("coverage", "probabilistic", "facility", "tabular")
 GREEDY_VARIANTS = ("csg", "csg-lazy", "greedy", "distorted-greedy")
@@ -457,3 +457,364 @@ def test_solution_value_is_reported_by_problem(name, random_instance, random_cos
     got = problem.value(x, torch.from_numpy(W)).numpy()
     np.testing.assert_allclose(got, objective(inst.value, x.numpy().astype(bool), W, 0.7),
                                rtol=1e-12, atol=1e-12)
+
+
+# ------------------------------------------------------------- partition matroid (groups)
+# References for ``Problem(groups=..., capacity=...)``, written from the definitions: an
+# element is a candidate while unselected and while its group holds fewer than its
+# capacity; the loop runs for the most elements a feasible set can hold.
+def random_partition(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Groups of 1 to 5 elements (ids interleaved by a permutation), capacities 1 or 2."""
+    sizes = []
+    while sum(sizes) < n:
+        sizes.append(int(min(rng.integers(1, 6), n - sum(sizes))))
+    ids = np.repeat(np.arange(len(sizes)), sizes)[rng.permutation(n)]
+    return ids, rng.integers(1, 3, len(sizes))
+
+
+def draw_k(rng: np.random.Generator, n: int, caps: np.ndarray) -> int | None:
+    """``None`` (the capacities' sum), below the capacities' sum, or above ``n``."""
+    total = int(caps.sum())
+    choices = [None, int(rng.integers(0, total)) if total > 0 else 0, n + 2]
+    return choices[int(rng.choice(3, p=[0.4, 0.4, 0.2]))]
+
+
+def steps_of(n: int, k: int | None, ids: np.ndarray, caps: np.ndarray) -> int:
+    """The most elements a feasible set holds."""
+    total = int(caps.sum()) if k is None else k
+    per_group = sum(min(int(c), int((ids == r).sum())) for r, c in enumerate(caps))
+    return min(total, n, per_group)
+
+
+def is_feasible_ref(mask: np.ndarray, k: int | None, ids: np.ndarray, caps: np.ndarray
+                    ) -> bool:
+    mask = np.asarray(mask, dtype=bool)
+    limit = int(caps.sum()) if k is None else k
+    return mask.sum() <= limit and all(mask[ids == r].sum() <= c for r, c in enumerate(caps))
+
+
+def reference_grouped(value, w: np.ndarray, k: int | None, lam: float, ids: np.ndarray,
+                      caps: np.ndarray, *, cost_scale: float, distorted: bool = False,
+                      stop: bool = True) -> np.ndarray:
+    """One cost row: the greedy family on a partition matroid, as a plain loop."""
+    n = w.shape[-1]
+    budget = steps_of(n, k, ids, caps)
+    chosen = np.zeros(n, dtype=bool)
+    count = [0] * len(caps)
+    f_chosen = 0.0
+    for step in range(budget):
+        alpha = (1 - 1 / budget) ** (budget - step - 1) if distorted else 1.0
+        best_e, best_score = -1, -math.inf
+        for e in range(n):
+            if chosen[e] or count[ids[e]] >= caps[ids[e]]:
+                continue
+            trial = chosen.copy()
+            trial[e] = True
+            score = alpha * (float(value(trial)) - f_chosen) - cost_scale * lam * float(w[e])
+            if score > best_score:  # strict: ties keep the lowest index
+                best_e, best_score = e, score
+        if best_score <= 0:  # no candidate at all is -inf: stop (or skip)
+            if stop:
+                break
+            continue
+        chosen[best_e] = True
+        count[ids[best_e]] += 1
+        f_chosen = float(value(chosen))
+    return chosen
+
+
+def reference_grouped_by_name(name: str, value, w, k, lam, ids, caps) -> np.ndarray:
+    if name in ("csg", "csg-lazy", "csg-plain"):
+        return reference_grouped(value, w, k, lam, ids, caps, cost_scale=2.0)
+    if name == "greedy":
+        return reference_grouped(value, w, k, lam, ids, caps, cost_scale=1.0)
+    if name == "distorted-greedy":
+        return reference_grouped(value, w, k, lam, ids, caps, cost_scale=1.0,
+                                 distorted=True, stop=False)
+    raise AssertionError(name)
+
+
+def brute_force_grouped(value, W: np.ndarray, k, lam, ids, caps
+                        ) -> tuple[np.ndarray, np.ndarray, int]:
+    """All ``2^n`` subsets in bitmask order, filtered by feasibility: ``(best values, first
+    maximal masks, number of feasible sets)`` per cost row."""
+    n = W.shape[-1]
+    codes = np.arange(1 << n)
+    masks = ((codes[:, None] >> np.arange(n)) & 1).astype(bool)
+    keep = np.array([is_feasible_ref(m, k, ids, caps) for m in masks])
+    masks = masks[keep]
+    g = value(masks)[None, :] - lam * (W @ masks.T.astype(np.float64))
+    return g.max(-1), masks[g.argmax(-1)], int(keep.sum())
+
+
+@dataclass(frozen=True)
+class GroupedCase:
+    inst: object
+    k: int | None
+    lam: float
+    ids: np.ndarray
+    caps: np.ndarray
+    W: np.ndarray
+
+    def problem(self) -> Problem:
+        return Problem(self.inst.f, k=self.k, lam=self.lam, groups=self.ids,
+                       capacity=self.caps)
+
+    def describe(self, row: int, got: np.ndarray, want: np.ndarray) -> str:
+        return (f"{self.inst.kind} integer={self.inst.integer} n={self.inst.n} k={self.k} "
+                f"lam={self.lam} groups={self.ids.tolist()} caps={self.caps.tolist()} "
+                f"w={self.W[row].tolist()}: got {np.flatnonzero(got).tolist()}, expected "
+                f"{np.flatnonzero(want).tolist()}")
+
+
+def grouped_cases(random_instance, random_costs, seed: int, *, per_kind: int, n_range,
+                  rows: int, lams=None, nonnegative: bool = False) -> list[GroupedCase]:
+    rng = np.random.default_rng(seed)
+    cases = []
+    for kind in KINDS:
+        for j in range(per_kind):
+            integer = j % 2 == 0  # exact data: ties everywhere
+            n = int(rng.integers(n_range[0], n_range[1] + 1))
+            inst = random_instance(kind, n, int(rng.integers(1, 16)), rng, integer=integer)
+            ids, caps = random_partition(rng, n)
+            k = draw_k(rng, n, caps)
+            if lams is None:
+                lam = float(rng.choice([0.0, 0.5, 1.0, 2.0] if integer else [0.0, 0.3, 1.0]))
+            else:
+                lam = float(rng.choice(lams))
+            negative = not nonnegative and rng.random() < 0.25
+            W = random_costs(inst, rng, (rows,), negative=negative)
+            cases.append(GroupedCase(inst, k, lam, ids, caps, W))
+    return cases
+
+
+@pytest.fixture(scope="module")
+def grouped_suite(random_instance, random_costs) -> list[GroupedCase]:
+    """4 kinds x 12 functions x 4 cost rows, n in 1..11, a fresh partition each."""
+    return grouped_cases(random_instance, random_costs, seed=1805, per_kind=12,
+                         n_range=(1, 11), rows=4)
+
+
+def solve_grouped(name: str, case: GroupedCase, dtype=torch.float64, **opts) -> np.ndarray:
+    solver_name = {"csg-lazy": "csg", "csg-plain": "csg"}.get(name, name)
+    opts = {"csg-lazy": {"lazy": True}, "csg-plain": {"incremental": False}}.get(name, opts)
+    x = make(solver_name, case.problem(), **opts)(torch.from_numpy(case.W).to(dtype))
+    assert x.dtype == dtype and x.shape == case.W.shape
+    return x.to(torch.float64).numpy()
+
+
+def test_grouped_suite_covers_the_corners(grouped_suite):
+    assert sum(c.W.shape[0] for c in grouped_suite) >= 150
+    assert any(c.k is None for c in grouped_suite)
+    assert any(c.k is not None and c.k < int(c.caps.sum()) for c in grouped_suite)
+    assert any(c.k is not None and c.k > c.inst.n for c in grouped_suite)
+    assert any((c.caps == 1).any() and (c.caps == 2).any() for c in grouped_suite)
+    sizes = {int(s) for c in grouped_suite for s in np.bincount(c.ids)}
+    assert sizes == {1, 2, 3, 4, 5}
+    # the constraint binds: the unconstrained CSG breaks a capacity on some rows
+    broken = 0
+    for c in grouped_suite:
+        free = make("csg", Problem(c.inst.f, k=c.inst.n, lam=c.lam))(torch.from_numpy(c.W))
+        broken += sum(not is_feasible_ref(m, c.k, c.ids, c.caps) for m in free.numpy())
+    assert broken >= 30
+
+
+@pytest.mark.parametrize("name", (*GREEDY_VARIANTS, "csg-plain"))
+def test_grouped_greedy_family_matches_reference(name, grouped_suite):
+    failures, checked = [], 0
+    for case in grouped_suite:
+        got = solve_grouped(name, case)
+        assert set(np.unique(got)) <= {0.0, 1.0}
+        for row in range(case.W.shape[0]):
+            want = reference_grouped_by_name(name, case.inst.value, case.W[row], case.k,
+                                             case.lam, case.ids, case.caps)
+            checked += 1
+            assert is_feasible_ref(got[row], case.k, case.ids, case.caps), case.describe(
+                row, got[row], want)
+            if not np.array_equal(got[row].astype(bool), want):
+                failures.append(case.describe(row, got[row], want))
+    assert checked >= 150
+    assert not failures, f"{len(failures)}/{checked} mismatches, e.g.\n" + "\n".join(
+        failures[:5])
+
+
+@pytest.mark.parametrize("chunk", [65536, 7])
+def test_grouped_exact_matches_brute_force(chunk, grouped_suite):
+    failures, checked = [], 0
+    for case in grouped_suite:
+        if case.inst.n > 10:
+            continue
+        value = case.inst.value
+        got = solve_grouped("exact", case, chunk=chunk)
+        best, first, count = brute_force_grouped(value, case.W, case.k, case.lam, case.ids,
+                                                 case.caps)
+        assert count_feasible_sets(case.problem()) == count
+        got_val = objective(value, got.astype(bool), case.W, case.lam)
+        for row in range(case.W.shape[0]):
+            checked += 1
+            ok = is_feasible_ref(got[row], case.k, case.ids, case.caps) and math.isclose(
+                got_val[row], best[row], rel_tol=1e-9, abs_tol=1e-9)
+            if case.inst.integer and ok:  # exact ties: the first in bitmask order wins
+                ok = np.array_equal(got[row].astype(bool), first[row])
+            if not ok:
+                failures.append(case.describe(row, got[row], first[row])
+                                + f" value {got_val[row]} vs best {best[row]}")
+    assert checked >= 100
+    assert not failures, f"{len(failures)}/{checked} mismatches, e.g.\n" + "\n".join(
+        failures[:5])
+
+
+def test_grouped_exact_ties_go_to_the_lowest_bitmask_across_groups():
+    # Modular f, all values and costs equal: every set of the maximal size ties. Groups
+    # {0, 3}, {1, 4}, {2, 5}, capacity 1, k = 2: the lowest bitmask of size 2 is {0, 1}
+    # (3 = 0b11), although the enumeration visits group 0's options first.
+    f = relax.WeightedCoverage([[e] for e in range(6)], weights=np.ones(6))
+    problem = Problem(f, k=2, lam=0.0, groups=[0, 1, 2, 0, 1, 2])
+    w = torch.zeros(6, dtype=torch.float64)
+    for chunk in (1, 2, 3, 1 << 16):
+        assert make("exact", problem, chunk=chunk)(w).tolist() == [1, 1, 0, 0, 0, 0]
+    # Element 1 made costlier (lam > 0): {0, 2} (0b101) is the lowest maximal set.
+    w[1] = 0.5
+    problem = Problem(f, k=2, lam=1.0, groups=[0, 1, 2, 0, 1, 2])
+    assert make("exact", problem, chunk=2)(w).tolist() == [1, 0, 1, 0, 0, 0]
+
+
+def test_grouped_exact_counts_feasible_sets_not_subsets():
+    # 4 robots x 5 routes, one route each: 6^4 = 1296 sets, whatever 2^20 is.
+    rng = np.random.default_rng(21)
+    f = relax.WeightedCoverage((rng.random((20, 12)) < 0.3).astype(np.float64))
+    robots = np.repeat(np.arange(4), 5)
+    problem = Problem(f, lam=1.0, groups=robots)
+    assert count_feasible_sets(problem) == 6**4
+    W = torch.from_numpy(rng.uniform(0.0, 1.0, (3, 20)))
+    x = make("exact", problem)(W)
+    assert bool(problem.is_feasible(x).all())
+    # its value beats (or ties) every greedy's, and every robot's best single choice
+    for name in ("csg", "greedy", "distorted-greedy"):
+        assert bool((problem.value(x, W) >= problem.value(make(name, problem)(W), W) - 1e-12
+                     ).all())
+    # n = 60 > 25 but few feasible sets: accepted; 30 groups of 2 with capacity 2 and no
+    # global cap (4^30 sets): refused, naming the count.
+    big = relax.WeightedCoverage((rng.random((60, 5)) < 0.3).astype(np.float64))
+    few = Problem(big, k=1, groups=np.arange(60) % 30, capacity=2)
+    assert count_feasible_sets(few) == 61
+    x = make("exact", few)(torch.zeros(60, dtype=torch.float64))
+    assert x.sum() == 1
+    many = Problem(big, groups=np.arange(60) % 30, capacity=2)
+    assert count_feasible_sets(many) == 4**30
+    with pytest.raises(ValueError, match=f"problem: .*{4**30} feasible sets"):
+        make("exact", many)
+    # without groups the count is sum_j C(n, j)
+    assert count_feasible_sets(Problem(big, k=2)) == 1 + 60 + 1770
+
+
+def test_grouped_greedy_is_half_of_the_optimum_for_monotone_f(random_instance, random_costs):
+    # lam = 0: f monotone on a matroid (partition truncated to k), greedy's f(S) >= OPT/2
+    # (Fisher, Nemhauser, Wolsey 1978); CSG is the same loop at lam = 0.
+    cases = grouped_cases(random_instance, random_costs, seed=4242, per_kind=30,
+                          n_range=(2, 10), rows=1, lams=[0.0])
+    worst, checked = math.inf, 0
+    for case in cases:
+        value = case.inst.value
+        opt = solve_grouped("exact", case).astype(bool)
+        best = float(value(opt)[0])
+        for name in ("greedy", "csg"):
+            S = solve_grouped(name, case).astype(bool)
+            got = float(value(S)[0])
+            assert got >= 0.5 * best - 1e-9, case.describe(0, S[0], opt[0])
+            assert got <= best + 1e-9
+            if best > 0:
+                worst = min(worst, got / best)
+        checked += 1
+    assert checked >= 100
+    assert worst < 1  # the instances are not all trivial for greedy
+
+
+def test_grouped_csg_guarantee_against_exact(random_instance, random_costs):
+    # The cardinality guarantee f(S) - lam c(S) >= 1/2 f(OPT) - lam c(OPT), with
+    # non-negative costs, checked on partition matroids too (it held on every instance).
+    cases = grouped_cases(random_instance, random_costs, seed=99, per_kind=15,
+                          n_range=(2, 10), rows=3, lams=[0.3, 1.0, 2.0], nonnegative=True)
+    failures, checked = [], 0
+    for case in cases:
+        value = case.inst.value
+        S = solve_grouped("csg", case).astype(bool)
+        opt = solve_grouped("exact", case).astype(bool)
+        lhs = objective(value, S, case.W, case.lam)
+        rhs = 0.5 * value(opt) - case.lam * (opt * case.W).sum(-1)
+        for row in range(case.W.shape[0]):
+            checked += 1
+            if lhs[row] < rhs[row] - 1e-9 * (1 + abs(rhs[row])):
+                failures.append(case.describe(row, S[row], opt[row]))
+    assert checked >= 150
+    assert not failures, f"{len(failures)}/{checked} violations, e.g.\n" + "\n".join(
+        failures[:5])
+
+
+def test_grouped_hand_example():
+    # Robot 0 flies routes 0, 1; robot 1 flies route 2; one route each. Route 0 and 1 are
+    # the best two, but robot 0 can take only one of them: route 0, then route 2.
+    f = relax.WeightedCoverage([[0], [1], [2]], weights=[3.0, 2.5, 1.0])
+    w = torch.zeros(3, dtype=torch.float64)
+    free = Problem(f, k=2, lam=1.0)
+    grouped = Problem(f, k=2, lam=1.0, groups=[0, 0, 1])
+    for name in DISCRETE:
+        assert make(name, free)(w).tolist() == [1, 1, 0], name
+        assert make(name, grouped)(w).tolist() == [1, 0, 1], name
+    # capacity 0 for robot 1 and k = None: just route 0
+    none = Problem(f, lam=1.0, groups=[0, 0, 1], capacity=[1, 0])
+    assert none.k == 1 and none.budget == 1
+    for name in DISCRETE:
+        assert make(name, none)(w).tolist() == [1, 0, 0], name
+    # distorted greedy with groups uses K = problem.budget = 2 (not k = 5): step 0 scores
+    # (1/2) gains - w = 1.5 - 2, 1.25 - 0, 0.5 - 0 -> route 1; step 1: route 2 (1 > 0).
+    wd = torch.tensor([2.0, 0.0, 0.0], dtype=torch.float64)
+    dist = Problem(f, k=5, lam=1.0, groups=[0, 0, 1])
+    assert make("distorted-greedy", dist)(wd).tolist() == [0, 1, 1]
+
+
+@pytest.mark.parametrize(("name", "opts"), SOLVER_VARIANTS)
+def test_grouped_batched_equals_per_row(name, opts, random_instance, random_costs):
+    rng = np.random.default_rng(31)
+    for kind in KINDS:
+        inst = random_instance(kind, 8, 10, rng, integer=kind != "probabilistic")
+        ids, caps = random_partition(rng, 8)
+        problem = Problem(inst.f, lam=0.5, groups=ids, capacity=caps)
+        solver = make(name, problem, **opts)
+        W = torch.from_numpy(random_costs(inst, rng, (2, 3), negative=True))
+        batched = solver(W)
+        assert batched.shape == (2, 3, 8)
+        per_row = torch.stack([solver(row) for row in W.reshape(6, 8)])
+        assert torch.equal(batched.reshape(6, 8), per_row), (name, kind)
+        assert bool(problem.is_feasible(batched).all())
+        # float32 costs: 0/1, feasible, the costs' dtype
+        x32 = solver(W.float())
+        assert x32.dtype == torch.float32 and bool(problem.is_feasible(x32).all())
+
+
+def test_grouped_full_rows_have_no_candidates():
+    # Row 0 favours the elements of group 0 (capacity 1), row 1 those of group 1: each row
+    # takes one element of its favoured group, then the other group's if worth it; a
+    # negative cost never makes a full group's element a candidate.
+    f = relax.WeightedCoverage([[0], [1], [2], [3]], weights=[1.0, 1.0, 1.0, 1.0])
+    problem = Problem(f, lam=1.0, groups=[0, 0, 1, 1])
+    W = torch.tensor([[-5.0, -4.0, 1.0, 1.0], [1.0, 1.0, -3.0, -6.0]], dtype=torch.float64)
+    for name in ("csg", "greedy", "distorted-greedy", "exact"):
+        assert make(name, problem)(W).tolist() == [[1, 0, 0, 0], [0, 0, 0, 1]], name
+    assert make("csg", problem, lazy=True)(W).tolist() == [[1, 0, 0, 0], [0, 0, 0, 1]]
+
+
+@pytest.mark.parametrize("name", DISCRETE)
+def test_grouped_bad_costs_give_the_usual_errors(name):
+    f = relax.WeightedCoverage([[0], [1], [2], [0, 1]])
+    solver = make(name, Problem(f, lam=1.0, groups=[0, 0, 1, 1]))
+    with pytest.raises(ValueError, match=r"w: expected shape \(\.\.\., 4\)"):
+        solver(torch.zeros(3, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"w: expected shape \(\.\.\., 4\)"):
+        solver(torch.zeros(2, 5, dtype=torch.float64))
+    with pytest.raises(TypeError, match="w: expected a floating dtype"):
+        solver(torch.zeros(4, dtype=torch.int64))
+    with pytest.raises(TypeError, match=r"w: expected a torch\.Tensor"):
+        solver([0.0] * 4)
+    with pytest.raises(ValueError, match="w"):
+        solver(torch.tensor([0.0, math.nan, 0.0, 0.0]))

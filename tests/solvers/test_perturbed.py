@@ -15,10 +15,12 @@ import torch
 from stochastic_reference import (
     ROWS,
     assert_close_mc,
+    group_sums,
     mean_se,
     modular,
     row_jacobians,
     small_coverage,
+    with_groups,
 )
 
 from solvers import make
@@ -130,3 +132,45 @@ def test_perturbed_gumbel_k1_modular_is_the_gumbel_max_trick(antithetic: bool) -
     exact = torch.autograd.functional.jacobian(
         lambda v: gumbel_max_expectation(a, v, 1.0, sigma), w)
     assert_close_mc(J, exact, J_se)
+
+
+# ------------------------------------------------------------------- partition matroid
+GROUPS = [0, 1, 0, 1]  # elements 0 and 2 share a robot; unconstrained CSG often takes both
+
+
+@functools.cache
+def grouped_fd(h: float = 0.05, samples: int = 3000) -> tuple[torch.Tensor, torch.Tensor]:
+    """Central differences of E[y(w - sigma Z)] under the groups, common random numbers."""
+    base, w = small_coverage(seed=1)
+    problem = with_groups(base, GROUPS)
+    n = problem.n
+    cols = []
+    for j in range(n):
+        step = torch.zeros(n, dtype=F64)
+        step[j] = h
+        out = [make("perturbed", problem, samples=samples, sigma=SIGMA, seed=4321)(
+            (w + sign * step).expand(ROWS, n).clone()) for sign in (1.0, -1.0)]
+        cols.append((out[0] - out[1]) / (2 * h))
+    return mean_se(torch.stack(cols, dim=-1))
+
+
+def test_perturbed_with_groups_is_feasible_and_its_jacobian_matches_finite_differences(
+        ) -> None:
+    base, w = small_coverage(seed=1)
+    problem = with_groups(base, GROUPS)
+    free = make("perturbed", base, samples=2000, sigma=SIGMA, seed=3)(w)
+    solver = make("perturbed", problem, samples=2000, sigma=SIGMA, seed=3)
+    y = solver(w)
+    assert float(group_sums(free, GROUPS)[0]) > 1.2  # the constraint binds...
+    assert bool((group_sums(y, GROUPS) <= 1 + 1e-12).all())  # ...and holds on average
+    assert bool(problem.is_feasible(y))
+    J, J_se = mean_se(row_jacobians(solver, w, ROWS))
+    fd, fd_se = grouped_fd()
+    assert J.diagonal().max() < -0.05
+    assert_close_mc(J, fd, J_se, fd_se, slack=0.005)
+    # the forward is the mean of the constrained CSG at the perturbed costs
+    W = w.expand(3, 4).clone()
+    z, _ = make("perturbed", problem, samples=4, sigma=SIGMA, seed=5).noise(W)
+    picks = make("csg", problem)((W - SIGMA * z).reshape(-1, 4)).reshape(4, 3, 4)
+    got = make("perturbed", problem, samples=4, sigma=SIGMA, seed=5)(W)
+    torch.testing.assert_close(got, picks.mean(0))
