@@ -161,14 +161,16 @@ class SetFunction(ABC):
         """
         return self.plan(tuple(like.shape), like.dtype, like.device).block_rows
 
-    def greedy_state(self, like: torch.Tensor) -> GreedyState:
+    def greedy_state(self, like: torch.Tensor, incremental: bool | None = None
+                     ) -> GreedyState:
         """Marginal gains of growing 0/1 sets, starting empty, for the greedy solvers.
 
         ``like`` is a ``(..., n)`` tensor giving the batch shape, dtype and device (the
         costs). The state's ``gains`` are ``f(e | S)`` (0 for ``e in S``), the same as
         ``gains(mask)``; functions with a cheaper update than re-evaluating all gains
         (coverage: only elements sharing a target with the added one change) return a
-        state that updates them in place.
+        state that updates them in place where :meth:`plan` says so (``incremental=None``),
+        always (``True``) or never (``False``: gains re-evaluated after each addition).
         """
         return GreedyState(self, like)
 

@@ -42,7 +42,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from relax._kernels.coverage_state import CoverageGreedyState
+from relax._kernels.coverage_state import CoverageGreedyState, ReevaluatedCoverageState
 from relax._kernels.layout import CoverageLayout
 from relax._kernels.products import GroupLayout, leave_one_out, leave_one_out_tangent, swap_index
 from relax._kernels.segments import Segments, expand_ranges, gather_rows, segment_reduce
@@ -389,12 +389,17 @@ class _TargetProducts(SetFunction):
             return "incremental"
         return "reevaluate"
 
-    def greedy_state(self, like: torch.Tensor) -> GreedyState:
-        """Incremental marginal gains where :meth:`plan` says so
-        (:class:`CoverageGreedyState`), re-evaluated ones otherwise."""
-        if self.plan(tuple(like.shape), like.dtype, like.device).greedy == "incremental":
+    def greedy_state(self, like: torch.Tensor, incremental: bool | None = None
+                     ) -> GreedyState:
+        """Incremental marginal gains (:class:`CoverageGreedyState`) where :meth:`plan`
+        says so or ``incremental``, re-evaluated ones otherwise
+        (:class:`ReevaluatedCoverageState`); both settle near ties from canonical sums."""
+        if incremental is None:
+            planned = self.plan(tuple(like.shape), like.dtype, like.device).greedy
+            incremental = planned == "incremental"
+        if incremental:
             return CoverageGreedyState(self, like)
-        return GreedyState(self, like)
+        return ReevaluatedCoverageState(self, like)
 
 
 def _log_space_products(incidence_t: Any, factors: torch.Tensor) -> torch.Tensor:

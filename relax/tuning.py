@@ -13,7 +13,7 @@ sizes and bucket merging are exercised by B2's batches.
 A function reads ``f.tuning`` (the module's :data:`TUNING` unless replaced on the
 instance): ``f.tuning = dataclasses.replace(f.tuning, greedy_incremental_entries=0)``
 forces the incremental greedy state on ``f`` alone. The shared sparse kernels
-(``bag_columns``, ``dense_operator_entries``, ``bucket_merge_padding``) read the module's
+(``bag_columns``, ``bucket_merge_padding``) read the module's
 :data:`TUNING`. Results do not depend on the table beyond rounding; only speed does.
 """
 
@@ -67,7 +67,7 @@ class Tuning:
         "below this many incidences the compiled D-CSG kernels take at most "
         "fused_small_rows rows")
     fused_small_rows: int = _cutoff(
-        8, "B5 fused-rows", "the largest batch sent to the compiled kernels on small functions")
+        16, "B5 fused-rows", "the largest batch sent to the compiled kernels on small functions")
     fused_few_rows: int = _cutoff(
         8, "B5 fused-rows", "on larger functions the compiled kernels take up to this many rows")
     fused_dense_incidences: int = _cutoff(
@@ -80,9 +80,6 @@ class Tuning:
         16, "B5 bag-columns",
         "sparse products of at least this many columns on CPU go through embedding_bag, "
         "narrower ones through torch's CSR kernel")
-    dense_operator_entries: int = _cutoff(
-        1 << 14, "B5 dense-operator",
-        "a constant sparse operator with at most this many rows x cols multiplies densely")
     bucket_merge_padding: int = _cutoff(
         2048, "B2 dcsg (probabilistic)",
         "neighbouring buckets of the leave-one-out trees merge when that pads at most this "

@@ -183,10 +183,11 @@ class SolverRegistry(SphinxDirective):
         rows = []
         for name, description in available().items():
             kind = "differentiable" if get(name).differentiable else "discrete"
+            constraints = "k, groups" if get(name).supports_groups else "k"
             opts = [f"{opt}: {tp} = {default!r}" for opt, tp, default in options_of(name)]
-            rows.append([code(name), kind, description, literal_lines(opts)])
-        return [table(["name", "kind", "description", "options (type = default)"], rows,
-                      [14, 12, 40, 34])]
+            rows.append([code(name), kind, constraints, description, literal_lines(opts)])
+        return [table(["name", "kind", "constraints", "description",
+                       "options (type = default)"], rows, [13, 11, 9, 36, 31])]
 
 
 def solver_default_role(name: str, rawtext: str, text: str, lineno: int, inliner: Any,

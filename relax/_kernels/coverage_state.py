@@ -1,5 +1,6 @@
-"""Incremental greedy gains of (probabilistic) coverage: a step touches only the chosen
-element's neighbourhood (the fast path behind ``greedy_state`` of the coverage functions)."""
+"""Greedy gains of (probabilistic) coverage: updated incrementally (a step touches only the
+chosen element's neighbourhood) or re-evaluated, both with canonical sums for near ties
+(the states behind ``greedy_state`` of the coverage functions)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import torch
 from relax._kernels.segments import expand_ranges, segment_reduce
 from relax.base import GreedyState
 
-__all__ = ["CoverageGreedyState"]
+__all__ = ["CoverageGreedyState", "ReevaluatedCoverageState"]
 
 
 class CoverageGreedyState(GreedyState):
@@ -51,12 +52,8 @@ class CoverageGreedyState(GreedyState):
         self._steps = 0
         singles = f._lazy["singles"]
         self._scale = float(singles.max()) if singles.numel() else 0.0
-        mantissa = torch.finfo(dtype).eps
-        weights = f.weights.numpy()
-        # Plain coverage with integer weights: every update is an exact integer sum.
-        self.exact = bool(self._unit and np.all(weights == np.round(weights))
-                          and float(weights.sum()) * mantissa < 1)
-        self._eps = mantissa
+        self.exact = _exact_integer_sums(f, dtype)
+        self._eps = torch.finfo(dtype).eps
 
     def tolerance(self) -> float:
         """Rounding bound of the updated gains: one rounding per update and per term."""
@@ -64,24 +61,13 @@ class CoverageGreedyState(GreedyState):
             return 0.0
         return 8.0 * (self._steps + 2) * self._eps * self._scale
 
+    @property
+    def _sets(self) -> torch.Tensor:
+        return self._mask
+
     def gains_exact_at(self, index: torch.Tensor) -> torch.Tensor:
         """Each element's remaining terms ``a_u c_ju P_u`` (zeros dropped), summed afresh."""
-        n, m = self.f.n, self.f.m
-        shape = index.shape
-        width = shape[-1]
-        flat = index.reshape(self._rows, width).reshape(-1)
-        rows = torch.arange(self._rows, device=index.device).repeat_interleave(width)
-        by_e = self._by_e
-        pos, own = expand_ranges(by_e.start[flat], by_e.count[flat])
-        target = by_e.index[pos]
-        terms = self._weights[target] * self._miss.view(-1)[rows[own] * m + target]
-        if not self._unit:
-            terms = terms * by_e.coeffs[pos]
-        keep = torch.nonzero(terms).squeeze(1)  # identical remaining terms, identical sums
-        lengths = torch.bincount(own[keep], minlength=flat.numel())
-        out = segment_reduce(terms[keep], "sum", lengths)
-        chosen = self._mask.view(-1)[rows * n + flat] != 0
-        return torch.where(chosen, torch.zeros_like(out), out).reshape(shape)
+        return _remaining_sums(self, index)
 
     @property
     def gains(self) -> torch.Tensor:
@@ -145,3 +131,93 @@ class CoverageGreedyState(GreedyState):
             self._alive[0, elem] = 0
         else:
             self._alive[rows, elems] = 0
+
+
+def _remaining_sums(state: Any, index: torch.Tensor) -> torch.Tensor:
+    """``f(j | S)`` at ``index`` from the state's miss probabilities ``_miss``: each
+    element's nonzero terms ``a_u c_ju P_u`` in target order, one segment sum per element,
+    so elements whose remaining terms are equal term by term get equal sums whatever their
+    targets' positions (a CSR product's vectorized sums depend on them)."""
+    f = state.f
+    n, m = f.n, f.m
+    shape = index.shape
+    width = shape[-1]
+    flat = index.reshape(state._rows, width).reshape(-1)
+    rows = torch.arange(state._rows, device=index.device).repeat_interleave(width)
+    by_e = state._by_e
+    pos, own = expand_ranges(by_e.start[flat], by_e.count[flat])
+    target = by_e.index[pos]
+    terms = state._weights[target] * state._miss.view(-1)[rows[own] * m + target]
+    if not state._unit:
+        terms = terms * by_e.coeffs[pos]
+    keep = torch.nonzero(terms).squeeze(1)  # identical remaining terms, identical sums
+    lengths = torch.bincount(own[keep], minlength=flat.numel())
+    out = segment_reduce(terms[keep], "sum", lengths)
+    chosen = state._sets.view(-1)[rows * n + flat] != 0
+    return torch.where(chosen, torch.zeros_like(out), out).reshape(shape)
+
+
+def _exact_integer_sums(f: Any, dtype: torch.dtype) -> bool:
+    """Plain coverage with integer weights whose total fits the mantissa: every gain, full
+    or updated, is an exact integer sum, so no tie needs settling."""
+    weights = f.weights.numpy()
+    return bool(f._unit_coeffs and np.all(weights == np.round(weights))
+                and float(weights.sum()) * torch.finfo(dtype).eps < 1)
+
+
+class ReevaluatedCoverageState(GreedyState):
+    """Greedy gains of (probabilistic) coverage re-evaluated by ``f.gains`` after each
+    addition (small functions, where the incremental bookkeeping costs more).
+
+    A full evaluation sums each element's terms in its kernel's order (a CSR product's
+    vectorized partial sums depend on where the terms sit), so two elements with equal
+    remaining contributions can differ by rounding. Unless the sums are exact integers,
+    the state is therefore ``exact = False`` with the rounding bound of one full
+    evaluation, and keeps the miss probabilities ``P_u`` so that :meth:`gains_exact_at`
+    settles near ties from canonical sums, as :class:`CoverageGreedyState` does.
+    """
+
+    def __init__(self, f: Any, like: torch.Tensor) -> None:
+        super().__init__(f, like)
+        self._rows = rows = math.prod(like.shape[:-1])
+        self.exact = _exact_integer_sums(f, like.dtype)
+        self._tolerance = 0.0
+        if self.exact:  # nothing to settle: no bookkeeping
+            return
+        self._unit = f._unit_coeffs
+        self._by_e, by_t = f._compressed(like)
+        self._miss = torch.ones((rows, f.m), dtype=like.dtype, device=like.device)
+        self._weights = f._cast("a", f.weights, like)
+        singles = f._singleton_gains(like)
+        scale = float(singles.max()) if singles.numel() else 0.0
+        # One rounding per factor of a target's product and per term of an element's sum.
+        depth = int(self._by_e.count.max()) + int(by_t.count.max()) if f.nnz else 0
+        self._tolerance = 8.0 * (depth + 2) * torch.finfo(like.dtype).eps * scale
+
+    @property
+    def _sets(self) -> torch.Tensor:
+        return self.mask.reshape(self._rows, self.f.n)
+
+    def tolerance(self) -> float:
+        return self._tolerance
+
+    def gains_exact_at(self, index: torch.Tensor) -> torch.Tensor:
+        """Each element's remaining terms ``a_u c_ju P_u`` (zeros dropped), summed afresh."""
+        return _remaining_sums(self, index)
+
+    def add(self, index: torch.Tensor, take: torch.Tensor) -> None:
+        super().add(index, take)
+        if self.exact:
+            return
+        rows = torch.nonzero(take.reshape(-1)).squeeze(1)
+        if rows.numel() == 0:
+            return
+        elems = index.reshape(-1)[rows]
+        by_e = self._by_e
+        pos, own = expand_ranges(by_e.start[elems], by_e.count[elems])
+        cell = rows[own] * self.f.m + by_e.index[pos]
+        miss = self._miss.view(-1)
+        if self._unit:
+            miss[cell] = 0
+        else:
+            miss[cell] = miss[cell] * torch.rsub(by_e.coeffs[pos].to(miss.dtype), 1)

@@ -78,13 +78,12 @@ class SparseOperator:
     """A constant sparse ``(rows, cols)`` matrix ``M`` applied to dense blocks.
 
     ``M.matmul(x)`` maps ``(cols, B) -> (rows, B)`` and is differentiable in ``x`` to any
-    order (its adjoint is ``M^T``, the operator ``transposed``). Small matrices multiply
-    densely; otherwise CSR kernels are used where torch has them (float32/float64 on CPU
-    and CUDA), an ``index_add`` over the entries elsewhere (half precision, other
-    devices). On CPU, blocks of at least ``bag_columns`` (:mod:`relax.tuning`) columns go through
-    ``embedding_bag`` (a sum of rows of ``x`` per row of ``M``, reading the CSR arrays
-    as they are): torch's CSR-times-dense kernel zero-fills and copies its output there.
-    Casts are cached per device and dtype.
+    order (its adjoint is ``M^T``, the operator ``transposed``). CSR kernels are used where
+    torch has them (float32/float64 on CPU and CUDA), an ``index_add`` over the entries
+    elsewhere (half precision, other devices). On CPU, blocks of at least ``bag_columns``
+    (:mod:`relax.tuning`) columns go through ``embedding_bag`` (a sum of rows of ``x`` per
+    row of ``M``, reading the CSR arrays as they are): torch's CSR-times-dense kernel
+    zero-fills and copies its output there. Casts are cached per device and dtype.
     """
 
     def __init__(self, rows: np.ndarray, cols: np.ndarray, values: np.ndarray,
@@ -105,20 +104,6 @@ class SparseOperator:
                                      self._values.numpy(), (self.shape[1], self.shape[0]),
                                      _transpose=self)
         return self._T
-
-    def _dense(self, x: torch.Tensor) -> torch.Tensor | None:
-        # Small matrices are faster dense: a sparse product has a fixed cost of tens of
-        # microseconds, a dense one of a few.
-        if self.shape[0] * self.shape[1] > tuning.TUNING.dense_operator_entries:
-            return None
-        key = ("dense", x.device, x.dtype)
-        dense = self._cache.get(key)
-        if dense is None:
-            dense = torch.zeros(self.shape, dtype=torch.float64)
-            dense.index_put_((self._rows, self._cols), self._values, accumulate=True)
-            dense = dense.to(device=x.device, dtype=x.dtype)
-            self._cache[key] = dense
-        return dense
 
     def _csr_ok(self, x: torch.Tensor) -> bool:
         return x.dtype in (torch.float32, torch.float64) and x.device.type in ("cpu", "cuda")
@@ -185,9 +170,6 @@ class SparseOperator:
     def _kernel(self, x: torch.Tensor) -> Any:
         if self._values.numel() == 0:
             return _EMPTY
-        dense = self._dense(x)
-        if dense is not None:
-            return dense
         if self._csr_ok(x):
             return self._csr(x)
         return self._coo(x)

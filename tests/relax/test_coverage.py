@@ -163,6 +163,51 @@ def test_incremental_state_tracks_the_gains(kind, random_instance):
             assert torch.equal(state.gains == 0, exact == 0)
 
 
+@pytest.mark.parametrize("kind", ["coverage", "probabilistic"])
+def test_reevaluated_state_settles_from_canonical_sums(kind, random_instance):
+    """The re-evaluated state: full-evaluation gains, an honest rounding bound, and
+    canonical sums that agree with them (exact for plain integer coverage)."""
+    from relax._kernels.coverage_state import ReevaluatedCoverageState
+
+    rng = np.random.default_rng(25)
+    for integer in (True, False):
+        inst = random_instance(kind, 12, 30, rng, integer=integer)
+        like = torch.zeros((3, inst.f.n), dtype=F64)
+        state = inst.f.greedy_state(like, incremental=False)
+        assert isinstance(state, ReevaluatedCoverageState)
+        assert state.exact == (integer and kind == "coverage")
+        assert (state.tolerance() == 0) == state.exact
+        for _ in range(5):
+            free = torch.rand(3, inst.f.n, dtype=F64).masked_fill(state.mask.bool(), -1.0)
+            state.add(free.argmax(-1), torch.rand(3) < 0.8)
+            torch.testing.assert_close(state.gains, inst.f.gains(state.mask), rtol=0, atol=0)
+            if not state.exact:
+                every = torch.arange(inst.f.n).expand(3, inst.f.n)
+                gap = (state.gains_exact_at(every) - state.gains).abs().max()
+                assert gap <= state.tolerance()
+
+
+def test_exact_ties_at_other_positions_go_to_the_lowest_index():
+    """Elements 1 and 2 have equal remaining terms at other entry positions, which a full
+    evaluation (vectorized CSR sums) can round apart: both greedy states pick element 1."""
+    rounded_apart = 0
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        # Element 0 (heavy targets 0..19) is picked first; then 1 and 2 both add exactly
+        # the weights of 20..39, but 2's entries sit among ten that 0 already covers.
+        weights = np.concatenate([rng.uniform(5.0, 6.0, 20), rng.uniform(0.1, 1.0, 20)])
+        targets = [list(range(20)), list(range(20, 40)),
+                   sorted(set(range(20, 40)) | set(range(0, 20, 2)))]
+        f = WeightedCoverage(targets, weights=weights)
+        gains = f.gains(torch.tensor([1.0, 0.0, 0.0], dtype=F64))
+        rounded_apart += int(gains[1] != gains[2])
+        problem = Problem(f, k=2, lam=0.0)
+        for incremental in (True, False):
+            x = make("csg", problem, incremental=incremental)(torch.zeros(3, dtype=F64))
+            assert x.tolist() == [1.0, 1.0, 0.0], (seed, incremental)
+    assert rounded_apart >= 1  # the instances do exercise a rounded-apart tie
+
+
 def test_incremental_state_single_row_path(random_instance):
     rng = np.random.default_rng(24)
     inst = random_instance("coverage", 20, 50, rng)

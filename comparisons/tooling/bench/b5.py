@@ -84,13 +84,6 @@ def _columns_planned(setting: Setting) -> str:
     return "embedding-bag" if rows > 1 and rows >= tuning.TUNING.bag_columns else "csr"
 
 
-def _dense_planned(setting: Setting) -> str:
-    from relax import tuning
-
-    covered = int((setting.f.matrix().sum(axis=0) > 0).sum())
-    return "dense" if setting.f.n * covered <= tuning.TUNING.dense_operator_entries else "sparse"
-
-
 CHOICES: dict[str, Choice] = {
     "greedy-incremental": Choice(
         field="greedy_incremental_entries",
@@ -129,7 +122,7 @@ CHOICES: dict[str, Choice] = {
         field="fused_small_rows", kernels=("fused", "torch"),
         force=lambda f, k: f, planned=lambda s: "fused" if _fused_planned(s) else "torch",
         solver="dcsg", backward=True, option="fused",
-        points=lambda tiny: [(15, 60, 412, 8), (15, 60, 412, 16), (1000, 10_000, 10_000, 8),
+        points=lambda tiny: [(15, 60, 412, 16), (15, 60, 412, 32), (1000, 10_000, 10_000, 8),
                              (1000, 10_000, 10_000, 32), (1000, 10_000, 100_000, 8),
                              (1000, 10_000, 100_000, 64), (1000, 10_000, 100_000, 256)
                              ][: 2 if tiny else None]),
@@ -137,18 +130,10 @@ CHOICES: dict[str, Choice] = {
         field="bag_columns", kernels=("embedding-bag", "csr"),
         force=lambda f, k: f, planned=_columns_planned, solver="dcsg", backward=True,
         options={"fused": False},
-        shared=lambda k: {"bag_columns": 0 if k == "embedding-bag" else _HUGE,
-                          "dense_operator_entries": 0},
+        shared=lambda k: {"bag_columns": 0 if k == "embedding-bag" else _HUGE},
         points=lambda tiny: [(200, 2000, 20_000, 8), (200, 2000, 20_000, 16),
                              (200, 2000, 20_000, 128), (1000, 10_000, 100_000, 16),
                              (1000, 10_000, 100_000, 64)][: 2 if tiny else None]),
-    "dense-operator": Choice(
-        field="dense_operator_entries", kernels=("dense", "sparse"),
-        force=lambda f, k: f, planned=_dense_planned, solver="dcsg", backward=True,
-        options={"fused": False},
-        shared=lambda k: {"dense_operator_entries": _HUGE if k == "dense" else 0},
-        points=lambda tiny: [(15, 60, 412, 32), (60, 600, 3000, 32), (100, 1000, 5000, 32),
-                             (200, 2000, 10_000, 32)][: 2 if tiny else None]),
 }
 
 
