@@ -33,6 +33,7 @@ import dataclasses
 import itertools
 import math
 
+import numpy as np
 import torch
 
 from relax.base import GreedyState
@@ -72,7 +73,7 @@ def greedy_select(problem: Problem, w: torch.Tensor, cost_scale: float,
     validated (``problem.check_costs``): the masks built here are not re-checked.
     """
     f, lam, budget = problem.f, problem.lam, problem.budget
-    state = f.greedy_state(w) if incremental else GreedyState(f, w)
+    state = f.greedy_state(w) if incremental else f.greedy_state(w, incremental=False)
     active = torch.ones(w.shape[:-1], dtype=torch.bool, device=w.device)
     penalty = cost_scale * lam * w
     for step in range(budget):
@@ -226,16 +227,24 @@ class DistortedGreedy(Solver):
         return greedy_select(self.problem, w, cost_scale=1.0, distorted=True, stop=False)
 
 
-def count_feasible_sets(problem: Problem) -> int:
+def count_feasible_sets(problem: Problem, limit: int | None = None) -> int:
     """The number of feasible sets of ``problem`` (the empty set included).
 
     Without groups ``sum_{j <= min(k, n)} C(n, j)``; with groups the coefficient sum, up to
-    degree ``k``, of ``prod_r sum_{j <= c_r} C(|r|, j) z^j`` (one factor per group).
+    degree ``k``, of ``prod_r sum_{j <= c_r} C(|r|, j) z^j`` (one factor per group). With
+    ``limit``, counting stops once the count is known to exceed it and ``limit + 1`` is
+    returned (``count_feasible_sets(p, MAX_EXACT_SETS) <= MAX_EXACT_SETS`` says whether
+    ``exact`` accepts a grouped problem).
     """
     n = problem.n
     if not problem.has_groups:
-        return sum(math.comb(n, j) for j in range(min(problem.k, n) + 1))
-    return _Enumeration(problem).total
+        total = 0
+        for j in range(min(problem.k, n) + 1):
+            total += math.comb(n, j)
+            if limit is not None and total > limit:
+                return limit + 1
+        return total
+    return _Enumeration(problem, limit).total
 
 
 class _Enumeration:
@@ -250,7 +259,8 @@ class _Enumeration:
     feasible sets, not ``2^n`` or the product of the groups' option counts.
     """
 
-    def __init__(self, problem: Problem) -> None:
+    def __init__(self, problem: Problem, limit: int | None = None) -> None:
+        """``limit``: stop counting (``total = limit + 1``) once more sets than it exist."""
         assert problem.groups is not None and problem.capacity is not None
         self.n = problem.n
         self.top = top = problem.budget
@@ -262,10 +272,14 @@ class _Enumeration:
         self.limits = [min(int(c), len(m), top) for c, m in zip(problem.capacity.tolist(),
                                                                  members, strict=True)]
         ways = [[1] * (top + 1)]
-        for m, limit in zip(reversed(members), reversed(self.limits), strict=True):
+        for m, most in zip(reversed(members), reversed(self.limits), strict=True):
             after = ways[0]
             ways.insert(0, [sum(math.comb(len(m), j) * after[t - j]
-                                for j in range(min(limit, t) + 1)) for t in range(top + 1)])
+                                for j in range(min(most, t) + 1)) for t in range(top + 1)])
+            # ways[0][top] only grows with more groups: past the limit, stop counting.
+            if limit is not None and ways[0][top] > limit:
+                ways[0][top] = limit + 1
+                break
         self.ways = ways
         self.total = ways[0][top]
         self._tables: dict[str, list[tuple[torch.Tensor, ...]]] = {}
@@ -276,10 +290,14 @@ class _Enumeration:
         if key not in self._tables:
             out = []
             for r, (m, limit) in enumerate(zip(self.members, self.limits, strict=True)):
-                combos = [c for j in range(limit + 1) for c in itertools.combinations(m, j)]
-                table = torch.full((len(combos), max(limit, 1)), self.n, dtype=torch.int64)
-                for row, c in enumerate(combos):
-                    table[row, :len(c)] = torch.tensor(c, dtype=torch.int64)
+                width = max(limit, 1)
+                blocks = []
+                for j in range(limit + 1):  # padded with n, the spare column of masks()
+                    combos = np.array(list(itertools.combinations(m, j)), dtype=np.int64)
+                    block = np.full((combos.shape[0], width), self.n, dtype=np.int64)
+                    block[:, :j] = combos.reshape(combos.shape[0], j)
+                    blocks.append(block)
+                table = torch.from_numpy(np.concatenate(blocks))
                 comb = [math.comb(len(m), j) for j in range(limit + 1)]
                 start = [sum(comb[:j]) for j in range(limit + 1)]
                 out.append(tuple(torch.tensor(v, dtype=torch.int64, device=device)
@@ -359,11 +377,11 @@ class ExactEnumeration(Solver):
         super().__init__(problem, **options)
         self._sets: _Enumeration | None = None
         if problem.has_groups:
-            sets = _Enumeration(problem)
+            sets = _Enumeration(problem, MAX_EXACT_SETS)
             if sets.total > MAX_EXACT_SETS:
-                raise ValueError(f"problem: exact enumeration refuses {sets.total} feasible "
-                                 f"sets > 2^{MAX_EXACT_N} (n = {problem.n}, "
-                                 f"{problem.num_groups} groups); use csg")
+                raise ValueError(f"problem: exact enumeration refuses more than "
+                                 f"2^{MAX_EXACT_N} feasible sets (n = {problem.n}, "
+                                 f"{problem.num_groups} groups, k = {problem.k}); use csg")
             self._sets = sets
         elif problem.n > MAX_EXACT_N:
             raise ValueError(f"problem: exact enumeration refuses n = {problem.n} > "

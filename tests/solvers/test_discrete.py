@@ -702,10 +702,22 @@ def test_grouped_exact_counts_feasible_sets_not_subsets():
     assert x.sum() == 1
     many = Problem(big, groups=np.arange(60) % 30, capacity=2)
     assert count_feasible_sets(many) == 4**30
-    with pytest.raises(ValueError, match=f"problem: .*{4**30} feasible sets"):
+    assert count_feasible_sets(many, limit=1000) == 1001
+    assert count_feasible_sets(many, limit=4**30) == 4**30
+    with pytest.raises(ValueError, match=r"problem: .* more than 2\^25 feasible sets"):
         make("exact", many)
+    # 2^25 sets exactly are accepted (25 robots of one route each, no global cap); one
+    # more robot is refused, before any enumeration.
+    single = relax.WeightedCoverage(np.eye(26)[:, :5])
+    assert count_feasible_sets(Problem(single, groups=np.arange(26) % 25)) == 3 * 2**24
+    ok = Problem(single, k=25, groups=np.arange(26), capacity=[1] * 25 + [0])
+    assert count_feasible_sets(ok, limit=2**25) == 2**25
+    make("exact", ok)
+    with pytest.raises(ValueError, match="more than 2"):
+        make("exact", Problem(single, groups=np.arange(26)))
     # without groups the count is sum_j C(n, j)
     assert count_feasible_sets(Problem(big, k=2)) == 1 + 60 + 1770
+    assert count_feasible_sets(Problem(big, k=2), limit=100) == 101
 
 
 def test_grouped_greedy_is_half_of_the_optimum_for_monotone_f(random_instance, random_costs):
