@@ -87,7 +87,8 @@ class Trajectory:
 
 @register
 class DifferentiableCSG(Solver):
-    """Differentiable Cost-Scaled Greedy (the seed's D-CSG).
+    """Differentiable Cost-Scaled Greedy (the seed's D-CSG), on the cardinality
+    constraint and, with a problem's groups, the partition matroid (module docstring).
 
     Options:
         tau: Gumbel-softmax temperature (> 0), in the units of the objective's gains:
@@ -98,7 +99,8 @@ class DifferentiableCSG(Solver):
             in the forward pass, the softmax's gradient in the backward pass.
         seed: an int seed or a ``torch.Generator`` for the noise.
         fused: the compiled kernels of :mod:`solvers.dcsg_fused` (weighted coverage on
-            CPU, row by row: only what each step changes is touched). ``None`` (default)
+            CPU without groups, row by row: only what each step changes is touched).
+            ``None`` (default)
             uses them where they apply and the batch is small (:func:`fused_planned`),
             ``False`` never (the torch path), ``True`` requires them (``ValueError`` where
             they do not apply).

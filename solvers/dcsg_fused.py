@@ -25,6 +25,9 @@ working dtype as the torch path keeps them. The stop branch, Gumbel noise, ``har
 (straight-through) and exact ones (``s_i = 1``: leave-one-out products taken explicitly)
 follow :func:`solvers.dcsg._step_in_place` and :func:`solvers.dcsg._backward_block`.
 
+The kernels solve the cardinality constraint only: a problem with groups (a partition
+matroid) is refused by :func:`solvers.dcsg.fused_obstacle` and runs the torch path.
+
 Reference: the seed's D-CSG; M. Minoux, "Accelerated greedy algorithms for maximizing
 submodular set functions", 1978 (the lazy bound).
 """

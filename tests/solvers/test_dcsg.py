@@ -686,3 +686,19 @@ def test_grouped_routing_refuses_the_compiled_kernels() -> None:
     assert recorded.plan(W) == "recorded"
     x = recorded(W.clone().requires_grad_())
     assert x.grad_fn is not None and mc.is_feasible(x).all()
+
+
+def test_hard_mode_gradients_at_the_clip_kinks() -> None:
+    """Hard mode moves on 0/1 points, so rooms are integers: a capacity-2 group with one
+    element taken sits at room = 1 and a full group at room = 0, the clip's kinks (its
+    derivative 1 there). The hand-written backward takes the recorded unroll's."""
+    rng = np.random.default_rng(50)
+    base, w = coverage_instance(rng, n=8, m=30, k=4, lam=0.3)
+    problem = Problem(base.f, k=4, lam=0.3, groups=[0, 0, 0, 1, 1, 1, 2, 2],
+                      capacity=[2, 1, 2])
+    W = (w * torch.from_numpy(rng.uniform(0.5, 1.5, (4, 8))))
+    # seed 3: the noise _check_fused_against_unroll draws below
+    path = make("dcsg", problem, tau=0.5, hard=True, seed=3).train().trajectory(W)
+    rooms = torch.stack([problem.room(s) for s in path.iterates[1:-1]])
+    assert (rooms == 1).any() and (rooms == 0).any()
+    _check_fused_against_unroll(problem, W, 0.5, True, True, rng)

@@ -161,3 +161,27 @@ def test_lazy_bound_keeps_every_normal_probability(dtype):
         torch.testing.assert_close(got, p.to(dtype).double(), rtol=rtol, atol=0)
         skipped += int((p == 0).sum())
     assert skipped > problem.budget * 100  # most coordinates were skipped
+
+
+def test_grouped_problems_never_reach_the_kernels(monkeypatch):
+    # The kernels know no groups: a grouped problem (small batch, weighted coverage on
+    # CPU, which fused=None would send to them without groups) runs the torch path.
+    rng = np.random.default_rng(62)
+    base, W = _instance(rng, 8, 20, 0.35, 4, batch=(2,))
+    grouped = Problem(base.f, k=4, lam=base.lam, groups=[0, 0, 1, 1, 1, 2, 2, 3],
+                      capacity=1)
+    assert make("dcsg", base, noise=False).plan(W) == "fused"
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the compiled kernels ran a grouped problem")
+
+    monkeypatch.setattr(dcsg_fused, "fused_forward", refuse)
+    solver = make("dcsg", grouped, tau=0.3, noise=False)
+    assert solver.plan(W) == "torch"
+    w = W.clone().requires_grad_()
+    x = solver(w)
+    x.sum().backward()
+    assert grouped.is_feasible(x.detach(), atol=1e-12).all()
+    assert (x.detach().sum(-1) > 0.5).all() and torch.isfinite(w.grad).all()
+    with pytest.raises(ValueError, match="groups"):
+        make("dcsg", grouped, fused=True)(W)
