@@ -124,8 +124,10 @@ def compare_cmd(config: str | None, run_dir: Path | None, executor: str | None,
                 no_report: bool, save_predictions: bool | None, **grid: str | None) -> None:
     """Run a grid of solvers x models x sample sizes x seeds (resumable).
 
-    CONFIG is a preset (quick, paper, ...) or a TOML file whose keys equal these flags.
-    With no CONFIG and no flags, runs the `quick` preset into runs/quick/.
+    CONFIG is a preset (quick, paper, multi-robot, ...) or a TOML file whose keys equal
+    these flags. With no CONFIG and no flags, runs the `quick` preset into runs/quick/.
+    `--kind multi-robot --robots R --routes-per-robot P [--task-value probabilistic]`
+    constrains the decision to one route per robot (n = R x P, k = R).
     """
     from comparisons.tooling.report import write_report
     from comparisons.tooling.report_e3 import summary_table
@@ -315,7 +317,8 @@ def _selected(mask: Any) -> Any:
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path),
               default=Path("runs/bench"), show_default=True)
 @click.option("--tiny", is_flag=True, help="tiny sizes (CI smoke run)")
-@click.option("--only", default=None, help="comma list of benchmarks (B1,B2,B3,B4,B5)")
+@click.option("--only", default=None,
+              help="comma list of benchmarks (B1,B2,B3,B4,B5,B6)")
 def bench_cmd(out: Path, tiny: bool, only: str | None) -> None:
     """Benchmarks: ratios against a baseline measured in the same process."""
     from comparisons.tooling.bench import run_benchmarks

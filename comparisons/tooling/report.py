@@ -8,6 +8,9 @@ writes, for whatever the run holds:
   seed's metric beside it, with a figure (``figures/e3_regret.png``);
 * ``noise_study.md`` instead, for a run over several noise levels (and
   ``noise_study.csv`` for its rows);
+* ``e3_multirobot.md`` for the cells of the ``multi-robot`` kind (partition matroid: one
+  route per robot), one section per task value and model, with its figure
+  (``figures/e3_multirobot.png``), ``runtime_multirobot.md`` and ``multirobot.csv``;
 * ``runtime.md``: training time and solver forward/backward time per solver;
 * ``e1_algorithms.md``: the D-CSG/CSG and NG/CSG ratio distributions and runtime ratio;
 * ``e2_qualitative.md``: the decision boundaries and the seed's Fig. 4-like figure;
@@ -33,7 +36,14 @@ import numpy as np
 
 from comparisons.learning.experiments import loss_of
 from comparisons.learning.losses import ORACLE_LOSSES
-from comparisons.tooling.report_e3 import e3_page, noise_page, solver_order, summary_table
+from comparisons.learning.scenarios import MULTI_ROBOT
+from comparisons.tooling.report_e3 import (
+    e3_page,
+    multirobot_page,
+    noise_page,
+    solver_order,
+    summary_table,
+)
 from comparisons.tooling.store import ResultStore
 from comparisons.tooling.tables import markdown_table
 
@@ -458,6 +468,15 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> list
         footer = _footer(run_dir, rows)
         names = []
         preamble = _description(run_dir)
+        # The multi-robot cells (partition matroid) get their own pages; the rest as ever.
+        robots = [r for r in ok if r.get("kind") == MULTI_ROBOT]
+        ok = [r for r in ok if r.get("kind") != MULTI_ROBOT]
+        if robots:
+            pages.append(multirobot_page(robots, out, footer, _save, _plt(), preamble,
+                                         _distinct_decisions(run_dir, robots)))
+            pages.append(_runtime(robots, out, footer, "runtime_multirobot"))
+            store.export_csv(out / "multirobot.csv")
+            names.append(f"e3_{run_dir.name}")
         if ok and len({r.get("noise") for r in ok}) > 1:
             pages.append(noise_page(ok, out, footer, _save, _plt(), preamble))
             store.export_csv(out / "noise_study.csv")
@@ -481,6 +500,6 @@ def write_report(run_dir: str | Path, out_dir: str | Path | None = None) -> list
     manifest = run_dir / "manifest.json"
     if manifest.exists() and names:  # the pages' provenance, kept beside them
         (out / "manifests").mkdir(exist_ok=True)
-        for name in names:
+        for name in dict.fromkeys(names):
             (out / "manifests" / f"{name}.json").write_text(manifest.read_text())
     return pages

@@ -1,9 +1,11 @@
 """The E3 pages: regret with confidence intervals, paired differences to MSE, references.
 
-``e3_page`` writes ``e3_regret.md`` (one section per model) and ``noise_page`` writes
-``noise_study.md`` for a run whose grid spans several noise levels; ``summary_table`` is
-what ``diffsub compare`` prints. Every figure is mean regret with its 95% confidence
-interval over replicates (data seed x instance seed); see :mod:`comparisons.learning.statistics`.
+``e3_page`` writes ``e3_regret.md`` (one section per model), ``noise_page`` writes
+``noise_study.md`` for a run whose grid spans several noise levels, ``multirobot_page``
+writes ``e3_multirobot.md`` for the cells of the ``multi-robot`` kind (one section per
+task value and model); ``summary_table`` is what ``diffsub compare`` prints. Every
+figure is mean regret with its 95% confidence interval over replicates (data seed x
+instance seed); see :mod:`comparisons.learning.statistics`.
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ from comparisons.learning.losses import ORACLE_LOSSES
 from comparisons.learning.statistics import Interval, group_rows, mean_interval, paired_difference
 from comparisons.tooling.tables import markdown_table
 
-__all__ = ["METRIC_TEXT", "e3_page", "noise_page", "solver_order", "summary_table"]
+__all__ = ["METRIC_TEXT", "MULTIROBOT_TEXT", "e3_page", "multirobot_page", "noise_page",
+           "solver_order", "summary_table"]
 
 Rows = list[dict[str, Any]]
 
@@ -39,6 +42,13 @@ REFERENCE_TEXT = (
     "training costs' mean, and `mse-scaled` on the `mse` model's predictions times one "
     "scalar chosen on the validation split by realized decision value: it separates "
     "\"learned to undo CSG's doubled cost term\" from learning the cost structure.")
+
+MULTIROBOT_TEXT = (
+    "Each robot flies at most one of its own candidate routes: the decision is constrained "
+    "by a partition matroid (one group of routes per robot, capacity 1) besides `k`. "
+    "Every step runs under it: the DOL solver layers are built on the constrained problem, "
+    "the deciding rule (CSG on the matroid) and model selection see feasible sets only, "
+    "and `S*` is the exact optimum over the feasible sets.")
 
 
 def solver_order(solvers: set[str]) -> list[str]:
@@ -187,7 +197,15 @@ def _settings(rows: Rows) -> str:
             f"{', '.join(reference)} on `mu`")
     if params.get("instance"):
         return text + _own_data_text(params)
-    if params:
+    if params.get("kind") == "multi-robot":
+        shapes = sorted({(r["params"]["params"]["robots"],
+                          r["params"]["params"]["routes_per_robot"]) for r in rows})
+        values = sorted({r["params"]["params"]["task_value"] for r in rows})
+        text += ("; multi-robot instances with " + ", ".join(
+            f"{a} robots x {b} routes (n = {a * b}, {(b + 1) ** a} feasible sets)"
+            for a, b in shapes) + f", one route per robot, task value "
+            f"{', '.join(values)}, lam = {params.get('lam')}, {params.get('epochs')} epochs")
+    elif params:
         text += (f"; {params.get('kind')} instances with n = {params.get('n')}, "
                  f"k = {params.get('k')}, lam = {params.get('lam')}, "
                  f"{params.get('epochs')} epochs")
@@ -239,6 +257,38 @@ def e3_page(rows: Rows, out: Path, footer: str, save: Callable[..., None], plt: 
                     REFERENCE_TEXT + "\n\n" + _settings(rows) + "\n\n" + preamble +
                     f"![regret vs samples](figures/{stem}.png)\n\n" + "\n".join(sections)
                     + footer)
+    return page
+
+
+def _task_value(row: dict[str, Any]) -> str:
+    params = row["params"]["params"] if isinstance(row.get("params"), dict) else {}
+    return str(params.get("task_value", "coverage"))
+
+
+def multirobot_page(rows: Rows, out: Path, footer: str, save: Callable[..., None], plt: Any,
+                    preamble: str = "", distinct: dict[str, int] | None = None) -> Path:
+    """``e3_multirobot.md`` and ``figures/e3_multirobot.png``: the regret of the
+    ``multi-robot`` cells against the training-set size, one section (and panel) per task
+    value and model, with the paired differences to MSE."""
+    groups = sorted({(_task_value(r), r["model"]) for r in rows})
+    solvers = solver_order({r["solver"] for r in rows})
+    fig, axes = plt.subplots(1, len(groups), figsize=(6 * len(groups), 4.2), squeeze=False)
+    sections = []
+    for ax, (value, model) in zip(axes[0], groups, strict=True):
+        mine = [r for r in rows if r["model"] == model and _task_value(r) == value]
+        sizes = sorted({r["n_train"] for r in mine})
+        present = [s for s in solvers if any(r["solver"] == s for r in mine)]
+        _draw(ax, mine, present, "n_train", sizes, f"{value}, {model}", "training samples",
+              log=True)
+        sections.append(f"## Task value {value}, {model}\n\n" +
+                        _section(mine, present, sizes, distinct))
+    save(plt, fig, out, "e3_multirobot.png")
+    page = out / "e3_multirobot.md"
+    page.write_text("# E3 under a partition matroid: multi-robot regret vs training-set "
+                    "size\n\n" + MULTIROBOT_TEXT + "\n\n" + METRIC_TEXT + " " +
+                    REFERENCE_TEXT + "\n\n" + _settings(rows) + "\n\n" + preamble +
+                    "![regret vs samples](figures/e3_multirobot.png)\n\n" +
+                    "\n".join(sections) + footer)
     return page
 
 

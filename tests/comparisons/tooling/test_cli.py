@@ -116,6 +116,76 @@ def test_failing_cell_is_recorded_and_the_rest_go_on(tmp_path: Path) -> None:
     assert reason.strip().endswith(error.split("\n", 1)[0]) and "SolverError" in reason
 
 
+MULTI_ROBOT = ["--kind", "multi-robot", "--robots", "3", "--routes-per-robot", "2",
+               "--d", "3", "--n-val", "20", "--n-test", "40", "--epochs", "2",
+               "--n-train", "20"]
+
+
+def _needs_groups(*names: str) -> None:
+    from solvers import get
+
+    missing = [name for name in names if not get(name).supports_groups]
+    if missing:
+        pytest.skip(f"{', '.join(missing)} does not support the partition matroid yet "
+                    "(issue 18: their commits land on main)")
+
+
+def test_multi_robot_end_to_end_decisions_are_feasible(tmp_path: Path) -> None:
+    _needs_groups("csg", "exact", "dcsg")
+    import torch
+
+    from comparisons.learning.metrics import decide
+    from comparisons.tooling.instances import load_instance
+
+    run = tmp_path / "robots"
+    out = diffsub("compare", "--solver", "mse,dcsg", "--seed", "0,1", "--run-dir", str(run),
+                  "--save-predictions", *MULTI_ROBOT)
+    assert out.returncode == 0, out.stderr
+    got = rows(run)
+    assert len(got) == 4 and all(r[3] == "ok" for r in got)
+    with sqlite3.connect(run / "results.sqlite") as conn:
+        stored = conn.execute("SELECT kind, reference, params FROM cells").fetchall()
+    for kind, reference, params in stored:
+        cell = json.loads(params)["params"]
+        assert kind == "multi-robot" and reference == "exact"
+        assert (cell["n"], cell["k"], cell["robots"], cell["routes_per_robot"]) == (6, 3, 3, 2)
+    (instance,) = (run / "instances").iterdir()
+    problem, _ = load_instance(instance)
+    assert problem.has_groups and problem.groups.tolist() == [0, 0, 1, 1, 2, 2]
+    for path in (run / "predictions").iterdir():
+        with np.load(path) as npz:
+            w_hat = torch.from_numpy(npz["w_hat"])
+        masks = decide(problem, w_hat)
+        assert bool(problem.is_feasible(masks).all()), path.name
+        assert problem.group_sums(masks.double()).max() <= 1
+    assert (run / "report" / "e3_multirobot.md").exists()
+    # the same command again: reproducible seeds, nothing new to run
+    again = diffsub("compare", "--solver", "mse,dcsg", "--seed", "0,1", "--run-dir", str(run),
+                    "--save-predictions", *MULTI_ROBOT)
+    assert again.returncode == 0 and "0 cell(s) run, 4 already stored" in again.stdout
+    clean = tmp_path / "clean"
+    subprocess.run([sys.executable, "-m", "comparisons.tooling.cli", "compare", "--solver",
+                    "mse,dcsg", "--seed", "0,1", "--run-dir", str(clean), "--quiet",
+                    "--no-report", *MULTI_ROBOT], check=True, env=ENV, timeout=300,
+                   capture_output=True)
+    assert rows(clean) == got  # the same seeds, the same numbers
+
+
+def test_multi_robot_usage_errors_name_the_solver_or_key(tmp_path: Path) -> None:
+    _needs_groups("csg", "exact")
+    run = tmp_path / "r"
+    out = diffsub("compare", "--solver", "mse,concave", "--run-dir", str(run), "--quiet",
+                  *MULTI_ROBOT)
+    assert out.returncode == 2 and "'concave' cannot run on kind 'multi-robot'" in out.stderr
+    out = diffsub("compare", "--solver", "mse", "--n", "10", "--run-dir", str(run),
+                  "--quiet", *MULTI_ROBOT)
+    assert out.returncode == 2 and "n: does not apply to kind 'multi-robot'" in out.stderr
+    out = diffsub("compare", "--solver", "mse", "--robots", "3", "--run-dir", str(run),
+                  "--quiet")
+    assert out.returncode == 2 and "robots: applies to kind 'multi-robot' only" in out.stderr
+    assert not (run / "results.sqlite").exists()
+
+
 def _count(run: Path) -> int:
     try:
         with sqlite3.connect(f"file:{run / 'results.sqlite'}?mode=ro", uri=True) as conn:

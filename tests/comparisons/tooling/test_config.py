@@ -175,3 +175,19 @@ def test_a_solver_without_groups_is_a_usage_error_naming_it(tmp_path, monkeypatc
                                           r"partition-matroid constraint"):
         load_config(None, {"kind": "multi-robot", "solver": ["mse", "ungrouped-dcsg"],
                            "imports": imports})
+
+
+def test_the_multi_robot_preset() -> None:
+    _groups_supported("csg", "exact", "dcsg", "lp", "concave", "perturbed", "dbb",
+                      "smoothed-greedy")
+    config = load_config("multi-robot")
+    cells = config.cells()
+    assert {(c.params["kind"], c.params["n"], c.params["k"]) for c in cells} == {
+        ("multi-robot", 20, 4)}
+    solvers = {c.params["solver"] for c in cells}
+    assert {"mse", "dcsg", "lp", "perturbed", "dbb", "smoothed-greedy", "concave"} <= solvers
+    assert {c.params["task_value"] for c in cells if c.params["solver"] == "concave"} == {
+        "probabilistic"}
+    assert {c.params["task_value"] for c in cells if c.params["solver"] == "dcsg"} == {
+        "coverage", "probabilistic"}
+    assert len(set(config.grid["n_train"])) >= 3 and len(cells) == len({c.key for c in cells})

@@ -52,3 +52,33 @@ def test_the_runtime_table_gives_each_row_its_ratio_to_dcsg(losses_run: Path,
         assert float(table[solver][4]) == pytest.approx(want, abs=0.006), solver
     assert float(table["dcsg"][4]) == 1.0
     assert np.isfinite(float(table["spo+"][2])) and float(table["spo+"][2]) > 0
+
+
+def test_a_multi_robot_run_gets_its_own_pages(tmp_path_factory: pytest.TempPathFactory,
+                                              tmp_path: Path) -> None:
+    from solvers import get
+
+    missing = [s for s in ("csg", "exact", "dcsg") if not get(s).supports_groups]
+    if missing:
+        pytest.skip(f"{', '.join(missing)} does not support the partition matroid yet")
+    run_dir = tmp_path_factory.mktemp("robots")
+    config = load_config(None, {**TINY, "kind": "multi-robot", "robots": 2,
+                                "routes_per_robot": 3, "d": 3,
+                                "task_value": ["coverage", "probabilistic"],
+                                "solver": ["mse", "oracle", "dcsg"], "seed": [0, 1]})
+    assert run_sweep(config, run_dir).failed == []
+    pages = write_report(run_dir, tmp_path)
+    assert [p.name for p in pages] == ["e3_multirobot.md", "runtime_multirobot.md"]
+    assert not (tmp_path / "e3_regret.md").exists()
+    assert (tmp_path / "multirobot.csv").read_text().count("multi-robot") >= 12
+    assert (tmp_path / "figures" / "e3_multirobot.png").stat().st_size > 1000
+    assert (tmp_path / "manifests" / f"e3_{run_dir.name}.json").exists()
+    text = pages[0].read_text()
+    assert text.startswith("# E3 under a partition matroid: multi-robot regret")
+    assert "2 robots x 3 routes (n = 6, 16 feasible sets), one route per robot" in text
+    assert "reference decision `S*`: exact on `mu`" in text
+    for value in ("coverage", "probabilistic"):  # one section per task value and model
+        assert f"## Task value {value}, nn1" in text
+    assert text.count("| n_train | mse | oracle | dcsg |") == 4  # regret and seed's metric
+    assert text.count("### Paired difference to two-stage MSE") == 2
+    assert text.count("| n_train | oracle | dcsg |") == 2
