@@ -55,6 +55,13 @@ def _tables(name: str, result: dict[str, Any]) -> list[tuple[list[str], list[lis
         return _b3_tables(result)
     if name == "B4":
         return _b4_tables(rows)
+    if name == "B6":
+        return [(["solver", "timed", "rows timed", "no groups (ms/inst.)",
+                  "groups (ms/inst.)", "groups / no groups"],
+                 [[r["solver"], r["timed"], r["rows_timed"], r["unconstrained_ms_per_instance"],
+                   r["constrained_ms_per_instance"] if r["supports_groups"]
+                   else "not supported", r["constrained_over_unconstrained"]]
+                  for r in rows])]
     if name == "B5":
         tables = [(["cut-off", "field", "n", "nnz", "rows", "planned", "kernel A (ms)",
                     "kernel B (ms)", "other / planned"],

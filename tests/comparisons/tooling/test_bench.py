@@ -33,7 +33,11 @@ ROW_KEYS = {
            "apricot_lazy_seconds_as_published", "apricot_naive_compile_seconds",
            "apricot_lazy_compile_seconds", "speedup_vs_fastest_apricot_as_published"},
     "B5": {"cutoff", "field", "n", "nnz", "rows", "planned", "other_over_planned"},
+    "B6": {"solver", "timed", "rows_timed", "n", "robots", "routes_per_robot",
+           "unconstrained_ms_per_instance", "constrained_ms_per_instance",
+           "constrained_over_unconstrained", "supports_groups"},
 }
+ALL = ["B1", "B2", "B3", "B4", "B5", "B6"]
 
 
 def check_report(report: dict, names: list[str]) -> None:
@@ -101,6 +105,8 @@ def check_report(report: dict, names: list[str]) -> None:
             assert (r["backward_seconds"] is None) == (r["case"] == "csg")
             if r["case"] == "csg":
                 assert r["ratio_to_csg"] == pytest.approx(1.0)
+    if "B6" in names:
+        check_b6(report["benchmarks"]["B6"])
     if "B4" in names and "skipped" not in report["benchmarks"]["B4"]:
         for r in report["benchmarks"]["B4"]["rows"]:
             assert r["identical_naive"], "greedy and apricot's naive greedy differ"
@@ -113,6 +119,30 @@ def check_report(report: dict, names: list[str]) -> None:
                           r["apricot_lazy_seconds_as_published"])
             assert r["speedup_vs_fastest_apricot_as_published"] == pytest.approx(
                 fastest / r["greedy_seconds"])
+
+
+def check_b6(b6: dict) -> None:
+    """One row per solver, timed with and without groups; the ratio is theirs."""
+    from comparisons.tooling.bench import b6 as constraint
+    from solvers import get
+
+    rows = {r["solver"]: r for r in b6["rows"]}
+    assert list(rows) == list(constraint.B6_SOLVERS)
+    assert "groups=3" in b6["settings"]["constrained"]
+    assert "groups" not in b6["settings"]["unconstrained"]
+    for name, r in rows.items():
+        assert (r["n"], r["robots"], r["routes_per_robot"]) == (12, 3, 4)
+        assert r["supports_groups"] == get(name).supports_groups, name
+        assert r["unconstrained_ms_per_instance"] > 0
+        assert r["timed"] == ("forward" if name in ("csg", "greedy") else "forward + backward")
+        if r["supports_groups"]:
+            assert r["constrained_ms_per_instance"] > 0
+            assert r["constrained_over_unconstrained"] == pytest.approx(
+                r["constrained_ms_per_instance"] / r["unconstrained_ms_per_instance"])
+        else:
+            assert r["constrained_ms_per_instance"] is None
+            assert r["constrained_over_unconstrained"] is None
+    assert rows["lp"]["rows_timed"] == 2 and rows["csg"]["rows_timed"] == 4
 
 
 def check_files(out: Path, names: list[str]) -> dict:
@@ -146,8 +176,8 @@ def test_tiny_run_through_the_function(tmp_path: Path) -> None:
     after = _apricot_kernels()
     assert after.keys() == kernels.keys()
     assert all(after[name] is fn for name, fn in kernels.items()), "apricot was patched"
-    check_report(report, ["B1", "B2", "B3", "B4", "B5"])
-    data = check_files(tmp_path / "out", ["B1", "B2", "B3", "B4", "B5"])
+    check_report(report, ALL)
+    data = check_files(tmp_path / "out", ALL)
     assert data["benchmarks"]["B1"]["rows"][0]["case"] == "csg"
     summary = "\n".join(lines)
     assert "target:" in summary and "bench.json" in summary
@@ -173,7 +203,7 @@ def test_tiny_run_through_the_cli(tmp_path: Path) -> None:
                            str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600,
                           env=ENV, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
-    check_files(out, ["B1", "B2", "B3", "B4", "B5"])
+    check_files(out, ALL)
     assert "B1: the seed's setting" in done.stdout
 
 
@@ -188,6 +218,24 @@ def test_only_selects_and_module_entry_point(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr[-2000:]
     data = check_files(tmp_path / "b", ["B1"])
     assert data["meta"]["command"] == "diffsub bench --tiny --only B1"
+
+
+def test_b6_alone_through_the_cli_and_its_page(tmp_path: Path) -> None:
+    done = subprocess.run([sys.executable, "-m", "comparisons.tooling.cli", "bench", "--tiny",
+                           "--only", "B6", "--out", str(tmp_path / "b6")], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300, env=ENV, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    data = check_files(tmp_path / "b6", ["B6"])
+    assert data["meta"]["command"] == "diffsub bench --tiny --only B6"
+    assert "B6: constraint cost" in done.stdout
+    from comparisons.tooling.report import write_report
+
+    (page,) = write_report(tmp_path / "b6", tmp_path / "site")
+    text = page.read_text()
+    assert "## B6: constraint cost" in text
+    assert "| solver | timed | rows timed | no groups (ms/inst.) | groups (ms/inst.) | " \
+           "groups / no groups |" in text
+    assert "- Target: D-CSG forward + backward with groups <= 2x without" in text
 
 
 def test_unknown_benchmark_is_a_usage_error(tmp_path: Path) -> None:
@@ -321,7 +369,8 @@ def test_the_bench_reads_public_apis_only() -> None:
     # solvers.dcsg._forward, relax._kernels ...) and no patching of apricot.
     folder = Path(bench.__file__).parent
     sources = sorted(folder.glob("*.py"))
-    assert {p.name for p in sources} >= {"b1.py", "b2.py", "b3.py", "b4.py", "harness.py"}
+    assert {p.name for p in sources} >= {"b1.py", "b2.py", "b3.py", "b4.py", "b5.py", "b6.py",
+                                         "harness.py"}
     for path in sources:
         text = path.read_text()
         assert "_kernels" not in text, path.name
