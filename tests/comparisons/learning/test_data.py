@@ -7,14 +7,23 @@ import pytest
 import torch
 
 from comparisons.learning.data import make_cost_map, make_dataset, selection_sizes
-from comparisons.learning.scenarios import KINDS, make_scenario
+from comparisons.learning.scenarios import KINDS, MULTI_ROBOT, make_scenario
 from relax import is_monotone, is_submodular
 from solvers import Problem
 
 
+def _scenario(kind: str, n: int, **kwargs: object):
+    """A scenario of ``n`` routes (multi-robot: two routes per robot where ``n`` is even,
+    else ``n`` robots with one route each)."""
+    if kind != MULTI_ROBOT:
+        return make_scenario(kind, n=n, **kwargs)
+    robots = n // 2 if n % 2 == 0 else n
+    return make_scenario(kind, robots=robots, routes_per_robot=n // robots, **kwargs)
+
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_scenarios_reproducible_and_seed_dependent(kind: str) -> None:
-    a, b, c = (make_scenario(kind, n=6, grid=6, seed=s) for s in (3, 3, 4))
+    a, b, c = (_scenario(kind, n=6, grid=6, seed=s) for s in (3, 3, 4))
     mask = torch.ones(6, dtype=torch.float64)
     assert float(a.f.value(mask)) == float(b.f.value(mask))
     assert all(np.array_equal(r, q) for r, q in zip(a.routes, b.routes, strict=True))
@@ -28,8 +37,12 @@ def test_scenarios_reproducible_and_seed_dependent(kind: str) -> None:
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_scenario_functions_are_monotone_submodular(kind: str) -> None:
-    f = make_scenario(kind, n=7, grid=6, seed=1).f
+    f = _scenario(kind, n=7, grid=6, seed=1).f
     assert is_monotone(f) and is_submodular(f)
+    if kind == MULTI_ROBOT:
+        g = make_scenario(kind, grid=6, seed=1, robots=3, routes_per_robot=2,
+                          task_value="probabilistic").f
+        assert is_monotone(g) and is_submodular(g)
 
 
 def test_scenario_bad_arguments() -> None:

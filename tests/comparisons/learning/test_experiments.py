@@ -117,3 +117,30 @@ def test_every_n_train_sees_the_same_test_set() -> None:
     a = e3_cell(solver="oracle", **{**TINY, "n_train": 10})
     b = e3_cell(solver="oracle", **{**TINY, "n_train": 40})
     assert a["regret"] == b["regret"] and a["reference_value"] == b["reference_value"]
+
+
+def test_e3_multi_robot_trains_and_scores_under_the_partition_matroid() -> None:
+    from solvers import get
+
+    missing = [s for s in ("csg", "exact", "dcsg") if not get(s).supports_groups]
+    if missing:
+        pytest.skip(f"{', '.join(missing)} does not support the partition matroid yet")
+    problem, cost_map = setting("multi-robot", 6, 3, 1.0, 3, 4, 0.25, 0, 3, 2, "coverage")
+    assert problem.has_groups and problem.groups.tolist() == [0, 0, 1, 1, 2, 2]
+    assert problem.k == 3 and cost_map.B.shape == (6, 3)
+    kwargs = {"kind": "multi-robot", "n": 6, "k": 3, "d": 3, "robots": 3,
+              "routes_per_robot": 2, "n_train": 20, "n_val": 20, "n_test": 30, "epochs": 2,
+              "noise": 0.25}
+    record = e3_cell(solver="dcsg", return_predictions=True, **kwargs)
+    assert record["reference"] == "exact" and record["kind"] == "multi-robot"
+    assert (record["robots"], record["routes_per_robot"], record["task_value"]) == (
+        3, 2, "coverage")
+    assert record["regret"] >= -1e-9  # nothing feasible beats the exact optimum
+    again = e3_cell(solver="dcsg", return_predictions=True, **kwargs)
+    assert again["regret"] == record["regret"]  # seeded: reproducible
+    with pytest.raises(ValueError, match=r"^n: kind 'multi-robot' has n = robots x "):
+        e3_cell(solver="mse", **{**kwargs, "n": 7})
+    # the task value reaches the function, the same routes and groups
+    other, _ = setting("multi-robot", 6, 3, 1.0, 3, 4, 0.25, 0, 3, 2, "probabilistic")
+    assert type(other.f).__name__ == "ProbabilisticCoverage"
+    assert other.groups.tolist() == problem.groups.tolist()
