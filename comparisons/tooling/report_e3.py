@@ -322,21 +322,32 @@ def noise_page(rows: Rows, out: Path, footer: str, save: Callable[..., None], pl
     return page
 
 
+def _scenario_label(row: dict[str, Any]) -> str:
+    """The row's kind, with the task value for ``multi-robot``."""
+    kind = str(row.get("kind"))
+    return f"{kind} ({_task_value(row)})" if kind == "multi-robot" else kind
+
+
 def summary_table(rows: Rows) -> str:
-    """Regret mean [95% CI] per (model, n_train) x solver (what ``compare`` prints)."""
+    """Regret mean [95% CI] per (model, n_train) x solver (what ``compare`` prints); per
+    scenario too (kind, and the task value of ``multi-robot``) where a run has several."""
     ok = [r for r in rows if r["status"] == "ok"]
     if not ok:
         return "no finished cells"
     solvers = solver_order({r["solver"] for r in ok})
+    labelled = [{**r, "scenario": _scenario_label(r)} for r in ok]
+    several = len({r["scenario"] for r in labelled}) > 1
     body = []
-    groups = group_rows(ok, "model", "noise", "n_train").items()
-    for (model, noise, n_train), group in sorted(groups, key=lambda kv: (
-            kv[0][0], -1.0 if kv[0][1] is None else kv[0][1], kv[0][2])):
+    groups = group_rows(labelled, "scenario", "model", "noise", "n_train").items()
+    for (scenario, model, noise, n_train), group in sorted(groups, key=lambda kv: (
+            kv[0][0], kv[0][1], -1.0 if kv[0][2] is None else kv[0][2], kv[0][3])):
         per = group_rows(group, "solver")
-        body.append([model, "-" if noise is None else f"{noise:g}", str(n_train)] + [
+        body.append(([scenario] if several else []) +
+                    [model, "-" if noise is None else f"{noise:g}", str(n_train)] + [
             mean_interval(r["regret"] for r in per.get((s,), [])).format() for s in solvers])
     return ("test regret against the best decision on expected costs, mean [95% CI]:\n" +
-            markdown_table(["model", "noise", "n_train", *solvers], body))
+            markdown_table([*(["scenario"] if several else []), "model", "noise", "n_train",
+                            *solvers], body))
 
 
 def interval_of(rows: Rows, **where: Any) -> Interval:

@@ -82,3 +82,9 @@ def test_a_multi_robot_run_gets_its_own_pages(tmp_path_factory: pytest.TempPathF
     assert text.count("| n_train | mse | oracle | dcsg |") == 4  # regret and seed's metric
     assert text.count("### Paired difference to two-stage MSE") == 2
     assert text.count("| n_train | oracle | dcsg |") == 2
+    from comparisons.tooling.report_e3 import summary_table
+
+    with ResultStore(run_dir / "results.sqlite") as store:
+        summary = summary_table(store.rows())
+    assert "| scenario | model | noise | n_train | mse | oracle | dcsg |" in summary
+    assert "| multi-robot (probabilistic) | nn1 |" in summary
