@@ -42,7 +42,7 @@ from solvers.problem import Problem
 from solvers.registry import register
 
 __all__ = ["CostScaledGreedy", "DistortedGreedy", "ExactEnumeration", "NaiveGreedy",
-           "blocked", "count_feasible_sets", "greedy_select"]
+           "blocked", "count_feasible_sets", "exact_applies", "greedy_select"]
 
 MAX_EXACT_N = 25
 # With groups, exact enumerates feasible sets only, and refuses more than this many.
@@ -345,6 +345,14 @@ def _precedes(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     pos = torch.arange(a.shape[-1], device=a.device).expand(a.shape)
     top = torch.where(diff, pos, -1).max(-1).values  # the highest differing bit
     return (top >= 0) & (a.gather(-1, top.clamp(min=0).unsqueeze(-1)).squeeze(-1) == 0)
+
+
+def exact_applies(problem: Problem) -> bool:
+    """Whether ``exact`` accepts ``problem``: ``n <= MAX_EXACT_N`` without groups, at
+    most ``MAX_EXACT_SETS`` feasible sets with them (:func:`count_feasible_sets`)."""
+    if not problem.has_groups:
+        return problem.n <= MAX_EXACT_N
+    return count_feasible_sets(problem, MAX_EXACT_SETS) <= MAX_EXACT_SETS
 
 
 @register

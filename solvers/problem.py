@@ -210,6 +210,25 @@ class Problem:
             feasible = feasible & (sums <= capacity.to(sums.dtype) + atol).all(-1)
         return feasible
 
+    def round(self, x: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
+        """A feasible 0/1 decision from points ``x`` of ``[0, 1]^n`` (batched).
+
+        The coordinates ``>= threshold`` are taken in decreasing order of ``x`` (ties to
+        the lowest index), each only while the total stays within ``k`` and its group
+        within its capacity. A feasible 0/1 ``x`` is returned as it is.
+        """
+        order = torch.sort(-x, dim=-1, stable=True).indices
+        mask = torch.zeros_like(x)
+        count = torch.zeros(x.shape[:-1], dtype=x.dtype, device=x.device)
+        for step in range(self.n):
+            j = order[..., step:step + 1]
+            ok = (x.gather(-1, j).squeeze(-1) >= threshold) & (count < self.k)
+            if self.groups is not None:
+                ok = ok & (self.room(mask).gather(-1, j).squeeze(-1) >= 1)
+            mask = mask.scatter(-1, j, ok.unsqueeze(-1).to(x.dtype))
+            count = count + ok.to(x.dtype)
+        return mask
+
     def __repr__(self) -> str:
         text = f"Problem(f={self.f!r}, k={self.k}, lam={self.lam:g}"
         if self.capacity is not None:

@@ -350,7 +350,7 @@ def e3_cell(*, n_train: int, model: str = "nn1", solver: str = "mse",
             raise ValueError("solver: 'oracle' needs expected costs (w_mean) in the data")
         kind, d, n = "instance", data.train.z.shape[1], problem.n
         noise = None  # your samples' noise is unknown: no noise level on the pages
-    check_decide(decide, problem.n)
+    check_decide(decide, problem)
     history = History()
     scale = 1.0
     if solver == "oracle":

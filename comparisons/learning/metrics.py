@@ -33,7 +33,7 @@ from dataclasses import asdict, dataclass
 import torch
 
 from solvers import Problem, make
-from solvers.discrete import MAX_EXACT_N
+from solvers.discrete import MAX_EXACT_N, exact_applies
 
 __all__ = ["DECIDE_RULES", "DecisionReport", "decide", "evaluate", "reference_decisions",
            "reference_name", "seed_regret_per_sample"]
@@ -42,33 +42,44 @@ DECIDE_RULES: tuple[str, ...] = ("csg", "greedy", "exact")
 _BEST_KNOWN = ("csg", "greedy", "distorted-greedy")
 
 
-def check_decide(rule: str, n: int) -> str:
-    """Validate a deciding rule for a ground set of size ``n``; returns it."""
+def _exact_applies(problem: Problem | int) -> bool:
+    # An int is a ground-set size without groups (the config's checks before any problem).
+    if isinstance(problem, Problem):
+        return exact_applies(problem)
+    return problem <= MAX_EXACT_N
+
+
+def check_decide(rule: str, problem: Problem | int) -> str:
+    """Validate a deciding rule for ``problem`` (or a ground set of that size); returns it."""
     if not isinstance(rule, str) or rule not in DECIDE_RULES:
         raise ValueError(f"decide: expected one of {', '.join(DECIDE_RULES)}, got {rule!r}")
-    if rule == "exact" and n > MAX_EXACT_N:
-        raise ValueError(f"decide: 'exact' enumerates subsets and needs n <= {MAX_EXACT_N}, "
-                         f"got n = {n}; use 'csg' or 'greedy'")
+    if rule == "exact" and not _exact_applies(problem):
+        n = problem.n if isinstance(problem, Problem) else problem
+        raise ValueError(f"decide: 'exact' enumerates the feasible sets and needs n <= "
+                         f"{MAX_EXACT_N} (or at most 2^{MAX_EXACT_N} feasible sets with "
+                         f"groups), got n = {n}; use 'csg' or 'greedy'")
     return rule
 
 
-def reference_name(n: int) -> str:
-    """What ``S*`` is for a ground set of size ``n``: ``"exact"`` or ``"best known"``."""
-    return "exact" if n <= MAX_EXACT_N else "best known"
+def reference_name(problem: Problem | int) -> str:
+    """What ``S*`` is for ``problem`` (or a ground set of that size): ``"exact"`` where the
+    feasible sets can be enumerated, else ``"best known"``."""
+    return "exact" if _exact_applies(problem) else "best known"
 
 
 @torch.no_grad()
 def decide(problem: Problem, w: torch.Tensor, rule: str = "csg") -> torch.Tensor:
     """0/1 decisions ``(..., n)`` of the discrete rule ``rule`` on costs ``w``."""
-    check_decide(rule, problem.n)
+    check_decide(rule, problem)
     return make(rule, problem)(problem.check_costs(w.double(), "w"))
 
 
 @torch.no_grad()
 def reference_decisions(problem: Problem, mu: torch.Tensor) -> torch.Tensor:
-    """``S*`` on expected costs ``mu``: exact for ``n <= 25``, else the best-known rule."""
+    """``S*`` on expected costs ``mu``: exact where the feasible sets can be enumerated
+    (``n <= 25``, or at most 2^25 feasible sets with groups), else the best-known rule."""
     mu = problem.check_costs(mu.double(), "mu")
-    if problem.n <= MAX_EXACT_N:
+    if exact_applies(problem):
         return make("exact", problem)(mu)
     masks = torch.stack([make(name, problem)(mu) for name in _BEST_KNOWN])
     values = problem.value(masks, mu)  # (rules, ...)
@@ -154,4 +165,4 @@ def evaluate(problem: Problem, w_hat: torch.Tensor, mu: torch.Tensor,
         seed_regret=float(kept.mean()) if kept.numel() else math.nan,
         n_excluded=int(torch.isnan(seed).sum()),
         mse=float(((w_hat - w.double()) ** 2).mean()),
-        n_samples=int(gap.numel()), decide=decide_rule, reference=reference_name(problem.n))
+        n_samples=int(gap.numel()), decide=decide_rule, reference=reference_name(problem))

@@ -130,7 +130,7 @@ def train(model: nn.Module, data: Dataset, problem: Problem, loss: str = "mse",
     batch_size = check_positive_int(batch_size, "batch_size")
     lr = check_real(lr, "lr", minimum=0.0, strict=True)
     mse_weight = check_real(mse_weight, "mse_weight", minimum=0.0)
-    check_decide(decide_rule, problem.n)
+    check_decide(decide_rule, problem)
     layer: Solver | None = None
     if loss == "dol":
         if solver is None:

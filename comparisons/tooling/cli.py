@@ -297,11 +297,13 @@ def solve_cmd(instance: Path, solver_name: str, options: tuple[str, ...]) -> Non
     solver.eval()
     with torch.no_grad():
         x = solver(w)
-        mask = (x >= 0.5).to(w.dtype)
+        mask = problem.round(x)  # x >= 0.5, feasible (a relaxed x may hold ties)
         out = {"solver": solver_name, "function": repr(problem.f), "n": problem.n,
                "k": problem.k, "lam": problem.lam, "x": x.tolist(),
                "selected": _selected(mask), "value": problem.value(mask, w).tolist(),
                "relaxed": problem.relaxed(x, w).tolist()}
+        if problem.groups is not None and problem.capacity is not None:
+            out |= {"groups": problem.groups.tolist(), "capacity": problem.capacity.tolist()}
     click.echo(json.dumps(out))
 
 

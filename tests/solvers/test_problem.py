@@ -321,3 +321,24 @@ class TestGroups:
         with pytest.raises(NotSupportedError, match="plain: does not support the partition"):
             Plain(Problem(f6, groups=[0, 0, 1, 1, 2, 2]))
         Plain(Problem(f6, k=2))  # no groups: fine
+
+
+def test_round_gives_feasible_masks_against_a_plain_loop(rng):
+    f = relax.WeightedCoverage([[0], [1], [2], [0, 3], [4], [5]])
+    groups = np.array([0, 0, 1, 1, 1, 2])
+    for capacity, k in (([1, 1, 1], 3), ([1, 2, 1], 2), ([2, 2, 1], None)):
+        p = Problem(f, k=k, groups=groups, capacity=capacity)
+        x = torch.from_numpy(rng.choice([0.0, 0.3, 0.5, 0.7, 1.0], (40, 6)))
+        got = p.round(x)
+        for row, mask in zip(x.numpy(), got.numpy(), strict=True):
+            want = np.zeros(6)
+            for j in sorted(range(6), key=lambda i: (-row[i], i)):
+                room = capacity[groups[j]] - want[groups == groups[j]].sum()
+                if row[j] >= 0.5 and want.sum() < p.k and room >= 1:
+                    want[j] = 1
+            assert mask.tolist() == want.tolist()
+        assert bool(p.is_feasible(got).all())
+    plain = Problem(f, k=2)
+    mask = torch.tensor([[1.0, 0, 1, 0, 0, 0]])
+    assert torch.equal(plain.round(mask), mask)  # feasible 0/1 decisions come back as is
+    assert plain.round(torch.full((6,), 0.5)).tolist() == [1, 1, 0, 0, 0, 0]

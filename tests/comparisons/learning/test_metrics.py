@@ -143,6 +143,28 @@ def test_best_known_reference_for_large_ground_sets() -> None:
     assert evaluate(problem, mu, mu).reference == "best known"
 
 
+def test_exact_reference_for_large_grouped_ground_sets() -> None:
+    """30 routes in 6 groups of 5, one each: 6^6 feasible sets, so S* is exact (and beats
+    every greedy), although 2^30 subsets could not be enumerated."""
+    rng = np.random.default_rng(4)
+    n = 30
+    f = WeightedCoverage(rng.random((n, 40)) < 0.15, rng.uniform(0.5, 2, 40))
+    problem = Problem(f, lam=1.0, groups=np.arange(n) // 5)
+    mu = torch.from_numpy(rng.uniform(0.2, 0.9, (3, n))) * f.gains(torch.zeros(n, dtype=F64))
+    star = reference_decisions(problem, mu)
+    assert bool(problem.is_feasible(star).all())
+    assert reference_name(problem) == "exact" and evaluate(problem, mu, mu).reference == "exact"
+    assert check_decide("exact", problem) == "exact"
+    from solvers import make
+    for rule in ("csg", "greedy"):
+        assert (problem.value(star, mu) >= problem.value(make(rule, problem)(mu), mu)
+                - 1e-12).all()
+    ungrouped = Problem(f, k=6, lam=1.0)
+    assert reference_name(ungrouped) == "best known"
+    with pytest.raises(ValueError, match=r"decide.*n <= 25"):
+        check_decide("exact", ungrouped)
+
+
 def test_bad_input_names_the_argument(problem: Problem) -> None:
     w = torch.ones(4, 3, dtype=F64)
     with pytest.raises(ValueError, match="mu"):
