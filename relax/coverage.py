@@ -42,6 +42,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from relax._kernels import greedy_compiled
 from relax._kernels.coverage_state import CoverageGreedyState, ReevaluatedCoverageState
 from relax._kernels.layout import CoverageLayout
 from relax._kernels.products import GroupLayout, leave_one_out, leave_one_out_tangent, swap_index
@@ -375,14 +376,26 @@ class _TargetProducts(SetFunction):
         batches elsewhere), the leave-one-out trees for ``gains_vjp``, and the
         incremental greedy state from ``tuning.greedy_incremental_entries`` rows x padded
         entries on ground sets of ``tuning.greedy_incremental_min_elements`` or more
-        (below either, re-evaluating costs less than the update's bookkeeping)."""
+        (below either, re-evaluating costs less than the update's bookkeeping); the
+        compiled greedy (:meth:`compiled_greedy`) instead on CPU in float32/64 from
+        ``tuning.greedy_compiled_min_elements`` elements where numba is importable."""
         padded = self._segments.padded_size()
         block = (max(1, self.tuning.tree_block_entries // max(1, padded))
                  if torch.device(device).type == "cpu" else None)
-        return KernelPlan(block_rows=block, greedy=self._greedy_kind(shape, padded),
+        return KernelPlan(block_rows=block,
+                          greedy=self._greedy_kind(shape, padded, dtype, device),
                           gains_vjp="trees")
 
-    def _greedy_kind(self, shape: tuple[int, ...], padded: int) -> str:
+    def _greedy_kind(self, shape: tuple[int, ...], padded: int, dtype: torch.dtype,
+                     device: torch.device) -> str:
+        if (torch.device(device).type == "cpu" and dtype in greedy_compiled.DTYPES
+                and self.n >= self.tuning.greedy_compiled_min_elements
+                and greedy_compiled.available()):
+            return "compiled"
+        return self._greedy_state_kind(shape, padded)
+
+    def _greedy_state_kind(self, shape: tuple[int, ...], padded: int) -> str:
+        """The torch greedy state's kind: ``"incremental"`` or ``"reevaluate"``."""
         rows = math.prod(shape[:-1])
         if (self.n >= self.tuning.greedy_incremental_min_elements
                 and rows * padded >= self.tuning.greedy_incremental_entries):
@@ -391,15 +404,47 @@ class _TargetProducts(SetFunction):
 
     def greedy_state(self, like: torch.Tensor, incremental: bool | None = None
                      ) -> GreedyState:
-        """Incremental marginal gains (:class:`CoverageGreedyState`) where :meth:`plan`
-        says so or ``incremental``, re-evaluated ones otherwise
+        """Incremental marginal gains (:class:`CoverageGreedyState`) from the incremental
+        cut-offs of :meth:`plan` (also where it plans the compiled greedy, which has no
+        state) or ``incremental``, re-evaluated ones otherwise
         (:class:`ReevaluatedCoverageState`); both settle near ties from canonical sums."""
         if incremental is None:
-            planned = self.plan(tuple(like.shape), like.dtype, like.device).greedy
-            incremental = planned == "incremental"
+            kind = self._greedy_state_kind(tuple(like.shape), self._segments.padded_size())
+            incremental = kind == "incremental"
         if incremental:
             return CoverageGreedyState(self, like)
         return ReevaluatedCoverageState(self, like)
+
+    def compiled_greedy(self, penalty: torch.Tensor, alphas: list[float], stop: bool,
+                        groups: torch.Tensor | None = None,
+                        capacity: torch.Tensor | None = None) -> torch.Tensor:
+        """The greedy solvers' selections in one compiled call (numba, float32/64 on CPU):
+        at step ``i`` the candidate maximizing ``alphas[i] f(j | S) - penalty_j`` (ties to
+        the lowest index), added if that score is positive; otherwise the row stops
+        (``stop``) or skips the step. Candidates are the unselected elements whose group
+        has room (``groups``/``capacity``: the partition matroid, or ``None``).
+
+        Gains are the canonical sums by which the torch greedy states settle near ties,
+        so the 0/1 masks (``penalty``'s shape and dtype) equal the torch loop's
+        (:mod:`relax._kernels.greedy_compiled`, lazy evaluations).
+        """
+        return greedy_compiled.greedy_rows(
+            self._greedy_tables(penalty), self._unit_coeffs, penalty, alphas, stop,
+            None if groups is None else groups.cpu().numpy(),
+            None if capacity is None else capacity.cpu().numpy())
+
+    def _greedy_tables(self, like: torch.Tensor) -> tuple[np.ndarray, ...]:
+        """The by-element table of the compiled greedy in ``like``'s dtype (cached):
+        ``(start, count, targets, c, 1 - c, a)``, rounded as the torch states round them."""
+        key = ("greedy tables", like.device, like.dtype)
+        tables = self._cast_cache.get(key)
+        if tables is None:
+            by_e, _ = self._compressed(like)
+            tables = tuple(np.ascontiguousarray(t.numpy()) for t in (
+                by_e.start, by_e.count, by_e.index, by_e.coeffs, torch.rsub(by_e.coeffs, 1),
+                self._cast("a", self._weights, like)))
+            self._cast_cache[key] = tables
+        return tables
 
 
 def _log_space_products(incidence_t: Any, factors: torch.Tensor) -> torch.Tensor:
@@ -566,7 +611,8 @@ class WeightedCoverage(_TargetProducts):
                         self.tuning.sparse_block_entries // width)
         local = rows * self.nnz > self.tuning.local_zero_entries
         return KernelPlan(block_rows=block,
-                          greedy=self._greedy_kind(shape, self._segments.padded_size()),
+                          greedy=self._greedy_kind(shape, self._segments.padded_size(),
+                                                   dtype, device),
                           gains_vjp="sparse-products",
                           zero_counts="local" if local else "products")
 

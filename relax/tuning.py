@@ -41,6 +41,11 @@ class Tuning:
     greedy_incremental_min_elements: int = _cutoff(
         200, "B5 greedy-incremental",
         "below this many elements re-evaluating every gain beats the incremental update")
+    greedy_compiled_min_elements: int = _cutoff(
+        64, "B5 greedy-compiled",
+        "coverage greedy solvers on CPU (float32/64, numba importable) run the compiled "
+        "lazy greedy from this many elements, the torch loop over the greedy state below "
+        "(a guess: to be measured)")
     tree_block_entries: int = _cutoff(
         1 << 20, "B2 dcsg (probabilistic)",
         "leave-one-out trees on CPU: blocks of about this many padded entries x rows")
@@ -101,11 +106,12 @@ class KernelPlan:
 
     ``block_rows``: rows per block for solvers that evaluate one batch many times (D-CSG;
     ``None``: the whole batch). ``greedy``: ``"incremental"`` or ``"reevaluate"`` gains
-    in :meth:`~relax.base.SetFunction.greedy_state`. ``gains_vjp``: how
-    :meth:`~relax.base.SetFunction.gains_vjp` differentiates: ``"autograd"``,
-    ``"closed-form"`` (the function's own), ``"trees"`` (leave-one-out products),
-    ``"row-products"`` (rows one by one; the trees where a factor is exactly 0) or
-    ``"sparse-products"`` (weighted coverage). ``zero_counts``: for
+    in :meth:`~relax.base.SetFunction.greedy_state`, or ``"compiled"``: the greedy
+    solvers run the function's compiled greedy (coverage on CPU) instead of a state.
+    ``gains_vjp``: how :meth:`~relax.base.SetFunction.gains_vjp` differentiates:
+    ``"autograd"``, ``"closed-form"`` (the function's own), ``"trees"`` (leave-one-out
+    products), ``"row-products"`` (rows one by one; the trees where a factor is exactly
+    0) or ``"sparse-products"`` (weighted coverage). ``zero_counts``: for
     ``"sparse-products"``, how exact zero factors are counted (``"local"`` or
     ``"products"``).
     """

@@ -63,7 +63,7 @@ def blocked(problem: Problem, mask: torch.Tensor) -> torch.Tensor:
 
 def greedy_select(problem: Problem, w: torch.Tensor, cost_scale: float,
                   distorted: bool = False, stop: bool = True,
-                  incremental: bool = True) -> torch.Tensor:
+                  incremental: bool = True, compiled: bool | None = None) -> torch.Tensor:
     """Batched greedy on ``alpha_i f(e|S) - cost_scale * lam * w_e``; returns 0/1 masks.
 
     The gains come from ``f.greedy_state`` (``incremental=True``): coverage functions update
@@ -71,11 +71,23 @@ def greedy_select(problem: Problem, w: torch.Tensor, cost_scale: float,
     ``incremental=False`` always re-evaluates (the reference path). With groups only
     elements whose group has room are candidates (:func:`blocked`). ``w`` must already be
     validated (``problem.check_costs``): the masks built here are not re-checked.
+
+    Where ``f.plan`` says ``greedy == "compiled"`` (coverage on CPU, float32/64) and
+    ``compiled`` is not ``False``, the whole loop runs in ``f.compiled_greedy`` instead,
+    with the same selections; ``compiled=True`` asks for it wherever it can run
+    (``ValueError`` elsewhere), ``compiled=False`` (or ``incremental=False``) keeps the
+    torch loop.
     """
     f, lam, budget = problem.f, problem.lam, problem.budget
+    penalty = cost_scale * lam * w
+    if incremental and _run_compiled(f, w, compiled):
+        alphas = ([(1 - 1 / budget) ** (budget - step - 1) for step in range(budget)]
+                  if distorted else [1.0] * budget)
+        groups, capacity = (problem.partition_on(w.device) if problem.has_groups
+                            else (None, None))
+        return f.compiled_greedy(penalty, alphas, stop, groups, capacity)
     state = f.greedy_state(w) if incremental else f.greedy_state(w, incremental=False)
     active = torch.ones(w.shape[:-1], dtype=torch.bool, device=w.device)
-    penalty = cost_scale * lam * w
     for step in range(budget):
         gains = state.gains
         if distorted:
@@ -93,6 +105,20 @@ def greedy_select(problem: Problem, w: torch.Tensor, cost_scale: float,
                 break
         state.add(index, take)
     return state.mask
+
+
+def _run_compiled(f: object, w: torch.Tensor, wanted: bool | None) -> bool:
+    """Whether :func:`greedy_select` runs ``f.compiled_greedy`` on ``w`` (see ``compiled``)."""
+    if wanted is False:
+        return False
+    if wanted is None:
+        return (w.device.type == "cpu"
+                and f.plan(tuple(w.shape), w.dtype, w.device).greedy == "compiled")
+    if not (callable(getattr(f, "compiled_greedy", None)) and w.device.type == "cpu"
+            and w.dtype in (torch.float32, torch.float64)):
+        raise ValueError(f"compiled: the compiled greedy runs coverage functions on float32/64 "
+                         f"costs on CPU, not {f!r} on {w.dtype} costs on {w.device}")
+    return True
 
 
 def _settle_near_ties(state: GreedyState, score: torch.Tensor, best: torch.Tensor,

@@ -1,0 +1,206 @@
+"""The whole discrete greedy of (probabilistic) coverage in one compiled call (numba, CPU).
+
+The torch loop of :func:`solvers.discrete.greedy_select` pays several kernel launches per
+step. Here each row's ``budget`` steps run in one compiled loop with lazy evaluations
+(Minoux 1978): every element keeps its last evaluated gain, which bounds the current one
+from above, in a max-heap; only the top of the heap is evaluated afresh until a fresh
+element is on top.
+
+Exactness: the selections equal the torch path's bit for bit. That path decides near ties
+(and scores near 0) from the canonical gains of
+:func:`relax._kernels.coverage_state._remaining_sums`, each element's nonzero terms
+``a_u c_ju P_u`` summed left to right in target order (``torch.segment_reduce`` on CPU),
+and away from ties the canonical argmax is its argmax too; exact (integer) states are
+canonical already. So this kernel evaluates every gain that way, in the working dtype
+with no reassociation: a zero term added leaves a sum unchanged, so all terms are summed.
+``P_u`` is updated in place as the states do (``0`` for unit coefficients, else
+``P_u * (1 - c)`` with ``1 - c`` rounded as torch rounds it), and a score is
+``alpha * gain - penalty`` rounded step by step as torch does (``alpha`` in the dtype).
+
+Why the stale values bound: ``P_u`` only falls as the set grows (each factor lies in
+``[0, 1]``, and rounding is monotone), so every term, and a sum of nonnegative terms added
+in a fixed order, only falls too; so does ``alpha * gain - penalty`` for a fixed
+``alpha``. For CSG and naive greedy (``alpha = 1``) the heap is keyed on stale scores
+across steps. Distorted greedy's ``alpha`` grows with the step, so a stale score is no
+bound; the heap keeps stale gains and is re-keyed with the step's ``alpha`` (``O(n)``) at
+the start of each step. Among equal keys the lower index sits higher, so a fresh top is
+the first maximum, as torch's ``max`` picks.
+
+Rows run one after another in a plain loop (each row is independent; threads are left to
+the callers).
+
+Reference: M. Minoux, "Accelerated greedy algorithms for maximizing submodular set
+functions", 1978.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency; the torch path remains
+    numba = None
+
+__all__ = ["DTYPES", "available", "greedy_rows"]
+
+DTYPES = (torch.float32, torch.float64)
+
+
+def available() -> bool:
+    """Whether the compiled greedy can run (numba importable)."""
+    return numba is not None
+
+
+if numba is not None:
+    _jit = numba.njit(cache=True, nogil=True)
+
+    @_jit
+    def _gain(j: int, e_start: Any, e_count: Any, e_tgt: Any, coeffs: Any, weights: Any,
+              unit: bool, miss: Any, zero: Any) -> Any:
+        """Element ``j``'s terms ``a_u c_ju P_u`` summed left to right (the canonical sum)."""
+        acc = zero
+        begin = e_start[j]
+        for q in range(begin, begin + e_count[j]):
+            u = e_tgt[q]
+            term = weights[u] * miss[u]
+            if not unit:
+                term = term * coeffs[q]
+            acc = acc + term
+        return acc
+
+    @_jit
+    def _above(a: int, b: int, key: Any) -> bool:
+        """Heap order: the higher key first, the lower index among equal keys."""
+        return key[a] > key[b] or (key[a] == key[b] and a < b)
+
+    @_jit
+    def _sift_down(heap: Any, size: int, i: int, key: Any) -> None:
+        item = heap[i]
+        while True:
+            child = 2 * i + 1
+            if child >= size:
+                break
+            if child + 1 < size and _above(heap[child + 1], heap[child], key):
+                child += 1
+            if not _above(heap[child], item, key):
+                break
+            heap[i] = heap[child]
+            i = child
+        heap[i] = item
+
+    @_jit
+    def _heapify(heap: Any, size: int, key: Any) -> None:
+        for i in range(size // 2 - 1, -1, -1):
+            _sift_down(heap, size, i, key)
+
+    @_jit
+    def _greedy_kernel(e_start: Any, e_count: Any, e_tgt: Any, coeffs: Any, keep: Any,
+                       weights: Any, unit: bool, penalty: Any, alphas: Any, rekey: bool,
+                       stop: bool, groups: Any, capacity: Any, zero: Any, out: Any) -> None:
+        rows, n = penalty.shape
+        budget = alphas.shape[0]
+        miss = np.empty(weights.shape[0], weights.dtype)
+        gain = np.empty(n, weights.dtype)
+        key = np.empty(n, weights.dtype)
+        stamp = np.empty(n, np.int64)
+        heap = np.empty(n, np.int64)
+        taken = np.empty(capacity.shape[0], np.int64)
+        for r in range(rows):
+            pen = penalty[r]
+            miss[:] = 1
+            taken[:] = 0
+            stamp[:] = 0
+            size = 0
+            if budget == 0:
+                continue
+            a = alphas[0]
+            for j in range(n):
+                if capacity[groups[j]] <= 0:
+                    continue
+                gain[j] = _gain(j, e_start, e_count, e_tgt, coeffs, weights, unit, miss, zero)
+                key[j] = a * gain[j] - pen[j]
+                heap[size] = j
+                size += 1
+            _heapify(heap, size, key)
+            version = 0  # elements added so far; a gain is fresh when stamped with it
+            for step in range(budget):
+                a = alphas[step]
+                if rekey and step > 0:
+                    for i in range(size):
+                        j = heap[i]
+                        key[j] = a * gain[j] - pen[j]
+                    _heapify(heap, size, key)
+                while size > 0:
+                    j = heap[0]
+                    if taken[groups[j]] >= capacity[groups[j]]:  # its group is full: for good
+                        size -= 1
+                        heap[0] = heap[size]
+                        _sift_down(heap, size, 0, key)
+                        continue
+                    if stamp[j] == version:
+                        break
+                    gain[j] = _gain(j, e_start, e_count, e_tgt, coeffs, weights, unit, miss,
+                                    zero)
+                    stamp[j] = version
+                    key[j] = a * gain[j] - pen[j]
+                    _sift_down(heap, size, 0, key)
+                if size == 0:  # no candidate left, now or later
+                    break
+                j = heap[0]
+                if not key[j] > 0:
+                    if stop:
+                        break
+                    continue
+                out[r, j] = 1
+                taken[groups[j]] += 1
+                size -= 1
+                heap[0] = heap[size]
+                _sift_down(heap, size, 0, key)
+                begin = e_start[j]
+                for q in range(begin, begin + e_count[j]):
+                    u = e_tgt[q]
+                    if unit:
+                        miss[u] = 0
+                    else:
+                        miss[u] = miss[u] * keep[q]
+                version += 1
+
+
+def greedy_rows(tables: tuple[np.ndarray, ...], unit: bool, penalty: torch.Tensor,
+                alphas: list[float], stop: bool, groups: np.ndarray | None,
+                capacity: np.ndarray | None) -> torch.Tensor:
+    """Greedy selections of every row of ``penalty`` (``(..., n)``, float32/64, CPU).
+
+    ``tables``: ``(e_start, e_count, e_tgt, coeffs, keep, weights)``, the by-element CSR
+    table (targets increasing within an element), its coefficients ``c`` and ``1 - c``
+    and the target weights, floating ones in ``penalty``'s dtype. Step ``i`` scores
+    ``alphas[i] * f(j | S) - penalty_j`` (``len(alphas)`` steps) over the elements whose
+    group has room (``groups``, ``capacity``; ``None``: no groups), takes the best if its
+    score is positive and otherwise stops (``stop``) or skips the step. Distorted greedy's
+    changing ``alphas`` are detected and re-key the heap each step. Returns 0/1 masks of
+    ``penalty``'s shape and dtype.
+    """
+    if numba is None:
+        raise ValueError("compiled: the compiled greedy needs numba, which is not installed")
+    dtype = penalty.dtype
+    if dtype not in DTYPES or penalty.device.type != "cpu":
+        raise ValueError(f"the compiled greedy runs float32/64 on CPU, got {dtype} on "
+                         f"{penalty.device}")
+    n = penalty.shape[-1]
+    flat = penalty.detach().reshape(-1, n).contiguous().numpy()
+    np_dtype = flat.dtype
+    steps = np.asarray(alphas, dtype=np.float64).astype(np_dtype)
+    rekey = bool(steps.size > 1 and np.any(steps != steps[0]))
+    if groups is None or capacity is None:
+        groups = np.zeros(n, np.int64)
+        capacity = np.full(1, n, np.int64)
+    out = np.zeros(flat.shape, np_dtype)
+    e_start, e_count, e_tgt, coeffs, keep, weights = tables
+    _greedy_kernel(e_start, e_count, e_tgt, coeffs, keep, weights, unit, flat, steps, rekey,
+                   stop, np.ascontiguousarray(groups, np.int64),
+                   np.ascontiguousarray(capacity, np.int64), np_dtype.type(0), out)
+    return torch.from_numpy(out).reshape(penalty.shape)
