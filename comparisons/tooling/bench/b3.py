@@ -2,7 +2,12 @@
 element (up to 10^6), k = 50, batch 1; the peak memory of each case (a fresh subprocess
 per case, :mod:`.memory`), how time grows with nnz, D-CSG's per-step statistics
 (:mod:`.sparse`) and a profile of its torch path; then the same incidences as
-probabilistic coverage.
+probabilistic coverage. Every figure is also given in SpMV units (one scipy CSR product
+over the same incidence in float32, :func:`~.harness.spmv_unit`, timed in the same rounds).
+
+The flat-gain part (issue 21): D-CSG on weighted coverage with target weights U(0, 1),
+each element covering exactly 100 targets (n = 10^4, m = 10^5, nnz = 10^6), and costs not
+tied to the values, U(0, 20) and U(0, 0.5), in eval and in train mode, forward + backward.
 
 Every size's cases run in the same interleaved rounds: the scaling exponent compares
 sizes, so a change of machine load must hit them alike.
@@ -27,12 +32,18 @@ from comparisons.tooling.bench.definition import (
 )
 from comparisons.tooling.bench.harness import (
     DTYPE,
+    SPMV,
     Echo,
+    Run,
     Setting,
     Sizes,
     b3_instance,
+    in_spmv,
     ratio,
     solver_case,
+    spmv_case,
+    timed_forward_backward,
+    weighted_instance,
 )
 from comparisons.tooling.bench.sparse import dcsg_step_changes, sparse_products_alone
 from comparisons.tooling.tables import fmt
@@ -50,6 +61,23 @@ CASES = {
 }
 B3_CASES = tuple(CASES)
 B3_PROBABILISTIC_CASES = ("csg", "dcsg forward + backward")
+FLAT_COSTS = ((0.0, 20.0), (0.0, 0.5))  # U(low, high), not tied to the values
+
+
+def _train_case(setting: Setting) -> Run:
+    """D-CSG in train mode (Gumbel noise, seed 0), forward + backward."""
+    from solvers import make
+
+    solver = make("dcsg", setting.problem, seed=0).train()
+    return timed_forward_backward(solver, setting.w, setting.probe)
+
+
+FLAT_CASES = {
+    "csg": CASES["csg"],
+    "dcsg forward + backward": CASES["dcsg forward + backward"],
+    "dcsg train forward + backward": Case(_train_case),
+}
+UNIT = Case(spmv_case)  # every part's SpMV unit, in the same rounds as its cases
 ROUNDS = {"": "b3_repeats"}  # every size's cases in the same rounds (Part.together)
 PROFILED = "dcsg torch path forward + backward"  # the fused path is one opaque call
 
@@ -70,6 +98,28 @@ def _instances(kind: str) -> Any:
                                 {"n": n, "m": m, "nnz": f.nnz}))
         return out
     return build
+
+
+def _flat_instances(sizes: Sizes) -> list[Instance]:
+    """The last weighted size (:func:`~.harness.weighted_instance`), once per cost range."""
+    n, m, per_element = sizes.weighted_sizes[-1]
+    f, _, _, build_seconds = weighted_instance(n, m, per_element)
+    probe = torch.from_numpy(np.random.default_rng(5).standard_normal(n)).to(DTYPE)
+    out = []
+    for i, (low, high) in enumerate(FLAT_COSTS):
+        w = torch.from_numpy(np.random.default_rng(n + 30 + i).uniform(low, high, n)).to(DTYPE)
+        costs = f"U({fmt(low)}, {fmt(high)})"
+        out.append(Instance(f"n={n}, costs {costs}", _setting(f, w, sizes.b3_k, probe),
+                            build_seconds, {"n": n, "m": m, "nnz": f.nnz, "costs": costs}))
+    return out
+
+
+def _in_spmv(m: Measured, case: str) -> dict[str, float | None]:
+    """The case's time, forward and backward in SpMV units (the instance's own unit)."""
+    unit = m.seconds(SPMV)
+    return {"spmv_seconds": unit, "spmv_units": in_spmv(m.seconds(case), unit),
+            "forward_spmv_units": in_spmv(m.phase(case, "forward"), unit),
+            "backward_spmv_units": in_spmv(m.phase(case, "backward"), unit)}
 
 
 def memory_probe(spec: dict[str, Any]) -> dict[str, Any]:
@@ -105,9 +155,10 @@ def _size_rows(m: Measured, sizes: Sizes, echo: Echo) -> tuple[list[dict[str, An
                      "peak_rss_mib": memory.mib(peak),
                      "extra_rss_mib": memory.mib(None if peak is None
                                                  else peak - spec["baseline_rss_bytes"]),
-                     "memory_error": spec.get("error")})
+                     "memory_error": spec.get("error"), **_in_spmv(m, case)})
     setting: Setting = m.instance.value
     size = {**fields, "build_seconds": m.instance.build_seconds,
+            "spmv_seconds": m.seconds(SPMV),
             "csg_selected": int(make("csg", setting.problem)(setting.w).sum()),
             "seconds": {case: m.seconds(case) for case in B3_CASES},
             "dcsg_step_changes": dcsg_step_changes(setting.problem, setting.w)}
@@ -139,13 +190,15 @@ def _result(sizes: Sizes, measured: dict[str, list[Measured]], echo: Echo) -> di
         per_size.append(size)
         profile = taken if taken is not None else profile
     scaling, affine = _growth(per_size)
-    probabilistic = [m.row(case) for m in measured["probabilistic"]
+    probabilistic = [{**m.row(case), **_in_spmv(m, case)} for m in measured["probabilistic"]
                      for case in B3_PROBABILISTIC_CASES]
+    flat = [{**m.row(case), **_in_spmv(m, case)} for m in measured["flat gain"]
+            for case in FLAT_CASES]
     return {"build_seconds": {str(s["n"]): s["build_seconds"] for s in per_size},
             "rows": rows, "sizes": per_size, "scaling_exponent": scaling,
             "affine_fit": affine,
             "dcsg_profile": {"n": per_size[-1]["n"], "case": PROFILED, "top_ops": profile},
-            "probabilistic_rows": probabilistic}
+            "probabilistic_rows": probabilistic, "flat_gain_rows": flat}
 
 
 def _settings(sizes: Sizes, measured: dict[str, list[Measured]]) -> dict[str, Any]:
@@ -154,7 +207,12 @@ def _settings(sizes: Sizes, measured: dict[str, list[Measured]]) -> dict[str, An
                         "detection probabilities U(0.2, 0.9))",
             "k": sizes.b3_k, "lam": LAM, "batch": 1,
             "costs": "U(0.05, 0.4) x singleton value", "rounds": sizes.b3_repeats,
-            "sizes": [list(s) for s in sizes.b3_sizes]}
+            "sizes": [list(s) for s in sizes.b3_sizes],
+            "spmv_unit": "one scipy CSR product A @ v over the instance's (n, m) incidence, "
+                         "float32, timed in the same rounds",
+            "flat_gain": "WeightedCoverage, n = {}, m = {}, {} targets per element, target "
+                         "weights U(0, 1); costs U(0, 20) and U(0, 0.5); k = {}, lam = {}, "
+                         "default tau".format(*sizes.weighted_sizes[-1], sizes.b3_k, LAM)}
 
 
 def _last(result: dict[str, Any], case: str, to: str = "csg") -> float | None:
@@ -171,6 +229,20 @@ def _peak(result: dict[str, Any]) -> float | None:
                  and r["case"] == "dcsg forward + backward"), None)
 
 
+def _spmv_of(rows: list[dict[str, Any]], case: str, **match: Any) -> float | None:
+    return next((r["spmv_units"] for r in rows if r["case"] == case
+                 and all(r[k] == v for k, v in match.items())), None)
+
+
+def _flat_target(costs: str) -> Target:
+    return Target(lambda r: f"issue 21: D-CSG forward + backward (eval) <= 100 SpMV on the "
+                            f"flat-gain instance, costs {costs} (n = "
+                            f"{r['flat_gain_rows'][0]['n']})",
+                  lambda r: _spmv_of(r["flat_gain_rows"], "dcsg forward + backward",
+                                     costs=costs),
+                  lambda v: v <= 100, applies=lambda r: bool(r.get("flat_gain_rows")))
+
+
 TARGETS = (
     Target(lambda r: f"D-CSG forward + backward <= 5x CSG (n = {_n(r)}, incremental CSG; "
                      f"D-CSG's torch path: {fmt(_last(r, PROFILED))}x, its sparse products "
@@ -185,6 +257,11 @@ TARGETS = (
     Target("D-CSG time grows about linearly in nnz (exponent of time against nnz in 0.8-1.2)",
            lambda r: r["scaling_exponent"]["dcsg forward + backward"],
            lambda e: 0.8 <= e <= 1.2, applies=lambda r: bool(r["scaling_exponent"])),
+    Target(lambda r: f"issue 21: D-CSG forward + backward <= 20 SpMV on B3's instance "
+                     f"(n = {_n(r)})",
+           lambda r: _spmv_of(r["rows"], "dcsg forward + backward", n=_n(r)),
+           lambda v: v <= 20),
+    *(_flat_target(f"U({fmt(low)}, {fmt(high)})") for low, high in FLAT_COSTS),
 )
 
 NOTES = (
@@ -219,13 +296,23 @@ NOTES = (
     "probabilistic_rows: the same incidences as probabilistic coverage (detection "
     "probabilities U(0.2, 0.9)), CSG (incremental) and D-CSG forward + backward, "
     "timed the same way; no target is set on them.",
+    "SpMV units: each time divided by the median time of one scipy CSR product A @ v over "
+    "the same instance's incidence (float32, random v; the mean of 10 products per round) "
+    "measured in the same interleaved rounds (spmv_seconds in the JSON): the unit of work "
+    "of issue 21, so the figures compare across machines better than seconds.",
+    "flat_gain_rows (issue 21): D-CSG forward + backward with the default solver (default "
+    "tau, seed 0) in eval mode (no noise) and in train mode (Gumbel noise), and CSG, on "
+    "weighted coverage with each element covering exactly the same number of random "
+    "targets and costs not tied to the values; the 20 and 100 SpMV targets are issue 21's "
+    "goals for this work, stated here before they are met.",
 )
 
 B3 = Benchmark(
     name="B3", title="scale: n up to 10,000, m = 10 n, up to 10^6 incidences, k = 50",
-    parts={"coverage": Part(_instances("coverage"), CASES, ROUNDS),
+    parts={"coverage": Part(_instances("coverage"), {**CASES, SPMV: UNIT}, ROUNDS),
            "probabilistic": Part(_instances("probabilistic"),
-                                 {case: CASES[case] for case in B3_PROBABILISTIC_CASES},
-                                 ROUNDS)},
+                                 {**{case: CASES[case] for case in B3_PROBABILISTIC_CASES},
+                                  SPMV: UNIT}, ROUNDS),
+           "flat gain": Part(_flat_instances, {**FLAT_CASES, SPMV: UNIT}, ROUNDS)},
     baseline="csg", result=_result, settings=_settings, targets=TARGETS, notes=NOTES,
 )

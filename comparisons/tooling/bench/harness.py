@@ -42,6 +42,13 @@ class Sizes:
     b3_k: int = 50
     b3_repeats: int = 5
     b4_repeats: int = 5  # every apricot fit as published compiles: about a second each
+    # (n, m, targets per element) of the weighted-coverage instances (issue 21): B4's
+    # submodlib peer and, at the last size, B3's flat-gain D-CSG cases
+    weighted_sizes: tuple[tuple[int, int, int], ...] = ((1_000, 10_000, 50),
+                                                        (10_000, 100_000, 100))
+    b4_submodlib_k: int = 50
+    b4_submodlib_batch: int = 64
+    b4_submodlib_repeats: int = 10
     memory_all_cases: bool = True
 
 
@@ -49,7 +56,9 @@ FULL = Sizes()
 TINY = Sizes(b1_repeats=10, b2_batch=8, b2_n=20, b2_m=100, b2_k=4, b2_density=0.1,
              b2_convex_rows=2, b2_repeats=2, b2_convex_repeats=1,
              b3_sizes=((100, 1_000, 5_000), (300, 3_000, 15_000)), b3_k=10, b3_repeats=2,
-             b4_repeats=1, memory_all_cases=False)
+             b4_repeats=1, weighted_sizes=((100, 1_000, 10), (300, 3_000, 20)),
+             b4_submodlib_k=10, b4_submodlib_batch=4, b4_submodlib_repeats=2,
+             memory_all_cases=False)
 
 
 # ---------------------------------------------------------------------------- timing
@@ -120,6 +129,38 @@ def ratio(a: float | None, b: float | None) -> float | None:
     return a / b
 
 
+# ------------------------------------------------------------------------ SpMV units
+SPMV = "spmv (unit)"  # the case name of the unit, wherever a part measures it
+SPMV_PRODUCTS = 10  # products per timed call (one product is too short to time alone)
+
+
+def spmv_unit(matrix: Any) -> Run:
+    """The unit of work: one scipy CSR product ``A @ v`` over the ``(n, m)`` incidence
+    ``matrix`` in float32 (``v`` random, float32), one ``solve`` phase per call (the mean
+    of :data:`SPMV_PRODUCTS` products). Timed in the same rounds as the cases it divides."""
+    A = sp.csr_array(matrix, dtype=np.float32)
+    A.sort_indices()
+    v = np.random.default_rng(0).random(A.shape[1], dtype=np.float32)
+
+    def run() -> Phases:
+        start = clock()
+        for _ in range(SPMV_PRODUCTS):
+            A @ v
+        return {"solve": (clock() - start) / SPMV_PRODUCTS}
+    return run
+
+
+def spmv_case(setting: Any) -> Run:
+    """:func:`spmv_unit` over ``setting.f.matrix()`` (a B3 :class:`Setting` or anything
+    with the function as ``f``)."""
+    return spmv_unit(setting.f.matrix())
+
+
+def in_spmv(seconds: float | None, unit: float | None) -> float | None:
+    """``seconds`` in SpMV units (``None`` where either is missing)."""
+    return ratio(seconds, unit)
+
+
 # ------------------------------------------------------------------------- instances
 @dataclasses.dataclass(frozen=True)
 class Setting:
@@ -165,6 +206,34 @@ def random_costs(f: Any, rng: np.random.Generator, shape: tuple[int, ...], low: 
     """Costs a random fraction ``[low, high)`` of each element's singleton value."""
     single = f.gains(torch.zeros(f.n, dtype=torch.float64)).numpy()
     return torch.from_numpy(rng.uniform(low, high, shape + (f.n,)) * single).to(DTYPE)
+
+
+def regular_incidence(n: int, m: int, per_element: int, seed: int) -> sp.csr_array:
+    """Each element covers exactly ``per_element`` distinct targets drawn uniformly: a
+    0/1 ``(n, m)`` matrix with ``n * per_element`` entries, sorted indices."""
+    rng = np.random.default_rng(seed)
+    per_element = min(per_element, m)
+    if 4 * per_element > m:  # dense rows: one draw without replacement each
+        cols = np.sort([rng.choice(m, per_element, replace=False) for _ in range(n)], axis=1)
+    else:  # iid draws per row, rows with a repeat redrawn: a uniform subset per row
+        cols = np.sort(rng.integers(0, m, size=(n, per_element)), axis=1)
+        while (bad := np.flatnonzero((np.diff(cols, axis=1) == 0).any(axis=1))).size:
+            cols[bad] = np.sort(rng.integers(0, m, size=(bad.size, per_element)), axis=1)
+    indptr = np.arange(0, n * per_element + 1, per_element, dtype=np.int64)
+    return sp.csr_array((np.ones(n * per_element), cols.ravel(), indptr), shape=(n, m))
+
+
+def weighted_instance(n: int, m: int, per_element: int
+                      ) -> tuple[Any, sp.csr_array, np.ndarray, float]:
+    """Issue 21's weighted coverage: :func:`regular_incidence` and target weights U(0, 1);
+    the function, its incidence and weights, and the build time (the constructor alone)."""
+    from relax import WeightedCoverage
+
+    incidence = regular_incidence(n, m, per_element, seed=n + 21)
+    weights = np.random.default_rng(n + 22).uniform(0.0, 1.0, m)
+    start = clock()
+    f = WeightedCoverage(incidence, weights)
+    return f, incidence, weights, clock() - start
 
 
 def b3_instance(n: int, m: int, nnz: int, kind: str = "coverage"

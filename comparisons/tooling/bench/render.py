@@ -54,7 +54,7 @@ def _tables(name: str, result: dict[str, Any]) -> list[tuple[list[str], list[lis
     if name == "B3":
         return _b3_tables(result)
     if name == "B4":
-        return _b4_tables(rows)
+        return _b4_tables(rows) + _b4_submodlib_tables(result)
     if name == "B6":
         return [(["solver", "timed", "rows timed", "no groups (ms/inst.)",
                   "groups (ms/inst.)", "groups / no groups"],
@@ -97,6 +97,50 @@ def _b4_tables(rows: list[dict[str, Any]]) -> list[tuple[list[str], list[list[An
     return tables
 
 
+def _b4_submodlib_tables(result: dict[str, Any]) -> list[tuple[list[str], list[list[Any]]]]:
+    """B4's submodlib part: per-instance times in ms and SpMV units, speedups, selections."""
+    rows = result.get("submodlib_rows")
+    if not rows:
+        return []
+    return [(["n", "nnz", "batch", "SpMV (ms)", "greedy (ms/inst.)", "csg (ms/inst.)",
+              "submodlib LazyGreedy (ms/inst.)", "greedy (SpMV)", "csg (SpMV)",
+              "submodlib (SpMV)", "submodlib / greedy", "submodlib / csg",
+              "submodlib build (s)", "same as submodlib (greedy, csg)", "closest tie"],
+             [[r["n"], r["nnz"], r["batch"], _scaled(r["spmv_seconds"], 1e3),
+               _scaled(r["greedy_seconds_per_instance"], 1e3),
+               _scaled(r["csg_seconds_per_instance"], 1e3),
+               _scaled(r["submodlib_seconds_per_instance"], 1e3), r["greedy_spmv_units"],
+               r["csg_spmv_units"], r["submodlib_spmv_units"],
+               r["speedup_greedy_vs_submodlib"], r["speedup_csg_vs_submodlib"],
+               r["submodlib_build_seconds"],
+               f"{fmt(r['identical_greedy'])}, {fmt(r['identical_csg'])}", r["closest_tie"]]
+              for r in rows])]
+
+
+def _b3_spmv_tables(result: dict[str, Any]) -> list[tuple[list[str], list[list[Any]]]]:
+    """B3's times in SpMV units (every part), and the flat-gain D-CSG cases."""
+    tables = []
+    timed = [("coverage", r) for r in result.get("rows", [])] + [
+        ("probabilistic", r) for r in result.get("probabilistic_rows", [])]
+    if timed and "spmv_units" in timed[0][1]:
+        tables.append((["function", "n", "nnz", "case", "SpMV (ms)", "time (SpMV)",
+                        "forward (SpMV)", "backward (SpMV)"],
+                       [[kind, r["n"], r["nnz"], r["case"], _scaled(r["spmv_seconds"], 1e3),
+                         r["spmv_units"], r["forward_spmv_units"], r["backward_spmv_units"]]
+                        for kind, r in timed]))
+    flat = result.get("flat_gain_rows")
+    if flat:
+        tables.append((["n", "nnz", "costs (flat gain)", "case", "time (ms)", "forward (ms)",
+                        "backward (ms)", "time (SpMV)", "forward (SpMV)", "backward (SpMV)",
+                        "/ csg"],
+                       [[r["n"], r["nnz"], r["costs"], r["case"], _scaled(r["seconds"], 1e3),
+                         _scaled(r["forward_seconds"], 1e3),
+                         _scaled(r["backward_seconds"], 1e3), r["spmv_units"],
+                         r["forward_spmv_units"], r["backward_spmv_units"], r["ratio_to_csg"]]
+                        for r in flat]))
+    return tables
+
+
 def _b3_tables(result: dict[str, Any]) -> list[tuple[list[str], list[list[Any]]]]:
     """B3's times, its per-step D-CSG statistics and its profile (those present)."""
     tables = [(["n", "nnz", "case", "time (s)", "forward (s)", "backward (s)", "/ csg",
@@ -124,6 +168,7 @@ def _b3_tables(result: dict[str, Any]) -> list[tuple[list[str], list[list[Any]]]
                         "backward (s)", "/ csg"],
                        [[r["n"], r["nnz"], r["case"], r["seconds"], r["forward_seconds"],
                          r["backward_seconds"], r["ratio_to_csg"]] for r in probabilistic]))
+    tables += _b3_spmv_tables(result)
     profile = result.get("dcsg_profile")
     if profile and profile.get("top_ops"):
         case = profile.get("case", "dcsg forward + backward")

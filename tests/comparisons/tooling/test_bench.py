@@ -105,6 +105,7 @@ def check_report(report: dict, names: list[str]) -> None:
             assert (r["backward_seconds"] is None) == (r["case"] == "csg")
             if r["case"] == "csg":
                 assert r["ratio_to_csg"] == pytest.approx(1.0)
+        check_b3_spmv(b3)
     if "B6" in names:
         check_b6(report["benchmarks"]["B6"])
     if "B4" in names and "skipped" not in report["benchmarks"]["B4"]:
@@ -119,6 +120,56 @@ def check_report(report: dict, names: list[str]) -> None:
                           r["apricot_lazy_seconds_as_published"])
             assert r["speedup_vs_fastest_apricot_as_published"] == pytest.approx(
                 fastest / r["greedy_seconds"])
+        check_b4_submodlib(report["benchmarks"]["B4"])
+
+
+def check_b3_spmv(b3: dict) -> None:
+    """Every B3 figure also in SpMV units, the unit its own instance's; the flat-gain
+    cases on both cost ranges; issue 21's SpMV targets stated."""
+    for r in b3["rows"] + b3["probabilistic_rows"] + b3["flat_gain_rows"]:
+        assert r["spmv_seconds"] > 0
+        assert r["spmv_units"] == pytest.approx(r["seconds"] / r["spmv_seconds"])
+        if r["backward_seconds"] is not None:
+            assert r["backward_spmv_units"] == pytest.approx(
+                r["backward_seconds"] / r["spmv_seconds"])
+    for size in b3["sizes"]:
+        assert {r["spmv_seconds"] for r in b3["rows"] if r["n"] == size["n"]} == {
+            size["spmv_seconds"]}
+    n, m, per_element = harness.TINY.weighted_sizes[-1]
+    flat = b3["flat_gain_rows"]
+    assert [(r["costs"], r["case"]) for r in flat] == [
+        (costs, case) for costs in ("U(0, 20)", "U(0, 0.5)") for case in scale.FLAT_CASES]
+    assert all((r["n"], r["m"], r["nnz"]) == (n, m, n * per_element) for r in flat)
+    texts = [t["target"] for t in b3["targets"]]
+    assert sum("<= 100 SpMV on the flat-gain instance" in t for t in texts) == 2
+    assert any("<= 20 SpMV on B3's instance" in t for t in texts)
+
+
+def check_b4_submodlib(b4: dict) -> None:
+    """The submodlib part: skipped with its reason, or one row per single size and one
+    for the batch, identical selections, SpMV units and speedups from the same medians."""
+    if "submodlib_skipped" in b4:
+        assert "submodlib" in b4["submodlib_skipped"] and not b4["submodlib_rows"]
+        assert not any("submodlib" in t["target"] for t in b4["targets"])
+        return
+    sizes = harness.TINY
+    rows = b4["submodlib_rows"]
+    assert [(r["n"], r["batch"]) for r in rows] == [
+        *[(n, 1) for n, _, _ in sizes.weighted_sizes],
+        (sizes.weighted_sizes[0][0], sizes.b4_submodlib_batch)]
+    for r in rows:
+        assert r["identical_greedy"] and r["identical_csg"], "ours and submodlib differ"
+        assert r["k"] == sizes.b4_submodlib_k and r["nnz"] == r["n"] * r["targets_per_element"]
+        assert 0 <= r["closest_tie"] <= 1 and r["coverage_submodlib"] > 0
+        for name in ("greedy", "csg", "submodlib"):
+            per = r[f"{name}_seconds_per_instance"]
+            assert per > 0
+            assert r[f"{name}_spmv_units"] == pytest.approx(per / r["spmv_seconds"])
+        assert r["speedup_greedy_vs_submodlib"] == pytest.approx(
+            r["submodlib_seconds_per_instance"] / r["greedy_seconds_per_instance"])
+    texts = [t["target"] for t in b4["targets"]]
+    assert sum("issue 21" in t for t in texts) == 4
+    assert any("identical selections to submodlib" in t for t in texts)
 
 
 def check_b6(b6: dict) -> None:
@@ -154,6 +205,9 @@ def check_files(out: Path, names: list[str]) -> dict:
         assert f"## {name}: " in text
     if "B3" in names:
         assert "case (probabilistic coverage)" in text
+        assert "| costs (flat gain) |" in text and "| time (SpMV) |" in text
+    if "B4" in names and data["benchmarks"]["B4"].get("submodlib_rows"):
+        assert "| submodlib LazyGreedy (ms/inst.) |" in text
     assert "## Provenance" in text and "Git commit" in text
     assert "| --- |" in text
     return data
@@ -169,13 +223,37 @@ def _apricot_kernels() -> dict[str, object]:
     return {name: getattr(module, name) for name in dir(module) if name.startswith("calc")}
 
 
+def _submodlib_objects() -> dict[str, object]:
+    """Every public name of submodlib's set-cover modules and its C++ extension, and the
+    attributes of the classes B4 calls: what patching would have to replace."""
+    try:
+        import importlib
+
+        modules = [importlib.import_module(name) for name in (
+            "submodlib", "submodlib.functions.setCover", "submodlib.functions.setFunction",
+            "submodlib_cpp")]
+    except Exception:  # submodlib absent or broken: its part is skipped
+        return {}
+    found: dict[str, object] = {}
+    for module in modules:
+        found.update({f"{module.__name__}.{name}": getattr(module, name)
+                      for name in dir(module) if not name.startswith("__")})
+    for cls in (modules[1].SetCoverFunction, modules[2].SetFunction, modules[3].SetCover):
+        found.update({f"{cls.__qualname__}.{name}": value
+                      for name, value in vars(cls).items() if not name.startswith("__")})
+    return found
+
+
 def test_tiny_run_through_the_function(tmp_path: Path) -> None:
     lines: list[str] = []
-    kernels = _apricot_kernels()
+    kernels, submodlib = _apricot_kernels(), _submodlib_objects()
     report = bench.run_benchmarks(tmp_path / "out", tiny=True, echo=lines.append)
     after = _apricot_kernels()
     assert after.keys() == kernels.keys()
     assert all(after[name] is fn for name, fn in kernels.items()), "apricot was patched"
+    after = _submodlib_objects()
+    assert after.keys() == submodlib.keys()
+    assert all(after[name] is obj for name, obj in submodlib.items()), "submodlib was patched"
     check_report(report, ALL)
     data = check_files(tmp_path / "out", ALL)
     assert data["benchmarks"]["B1"]["rows"][0]["case"] == "csg"
@@ -260,6 +338,50 @@ def test_b4_without_apricot_is_skipped(tmp_path: Path, monkeypatch: pytest.Monke
     assert "skipped" in result and "apricot" in result["skipped"]
     text = (tmp_path / "bench.md").read_text()
     assert "Skipped:" in text
+
+
+def test_b4_without_submodlib_skips_its_part_only(tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("apricot")
+    monkeypatch.setitem(sys.modules, "submodlib", None)  # import submodlib raises ImportError
+    report = bench.run_benchmarks(tmp_path, tiny=True, only=["B4"], echo=lambda s: None)
+    result = report["benchmarks"]["B4"]
+    assert "skipped" not in result and result["rows"]  # apricot's part as before
+    assert "submodlib-py is not importable" in result["submodlib_skipped"]
+    assert result["submodlib_rows"] == []
+    check_b4_submodlib(result)
+    text = (tmp_path / "bench.md").read_text()
+    assert "submodlib-py is not importable" in text
+    assert "submodlib LazyGreedy (ms/inst.)" not in text
+
+
+def test_b4_submodlib_is_skipped_cleanly_when_missing(monkeypatch: pytest.MonkeyPatch) -> None:
+    from comparisons.tooling.bench import b4
+
+    monkeypatch.setitem(sys.modules, "submodlib", None)
+    with pytest.raises(definition.Skipped, match="submodlib-py is not importable"):
+        b4._import_submodlib()
+    assert b4._submodlib_instances(harness.TINY) == []
+    assert "submodlib_skipped" in b4._submodlib_status()
+
+
+def test_regular_incidence_and_weighted_instance() -> None:
+    for n, m, per_element in ((50, 400, 7), (20, 30, 12), (5, 6, 6)):
+        A = harness.regular_incidence(n, m, per_element, seed=3)
+        assert A.shape == (n, m) and A.nnz == n * per_element and A.has_sorted_indices
+        assert (A.toarray().sum(axis=1) == per_element).all()  # distinct targets per row
+        assert abs(A - harness.regular_incidence(n, m, per_element, seed=3)).sum() == 0
+    f, incidence, weights, build = harness.weighted_instance(30, 200, 5)
+    assert f.nnz == 150 and build >= 0 and ((weights >= 0) & (weights < 1)).all()
+    assert (abs(f.matrix() - incidence)).sum() == 0
+    assert torch.allclose(f.weights.double(), torch.from_numpy(weights))
+
+
+def test_spmv_unit_times_one_product() -> None:
+    A = harness.regular_incidence(40, 300, 6, seed=1)
+    phases = harness.spmv_unit(A)()
+    assert set(phases) == {"solve"} and phases["solve"] > 0
+    assert harness.in_spmv(3.0, 1.5) == 2.0 and harness.in_spmv(None, 1.0) is None
 
 
 def test_markdown_renders_every_value_kind() -> None:
@@ -384,7 +506,7 @@ def test_the_bench_reads_public_apis_only() -> None:
                            and not m.startswith("__")]
                 assert not private, (
                     f"{path.name}:{node.lineno} imports {node.module}")
-                if node.module.split(".")[0] in ("relax", "solvers", "apricot"):
+                if node.module.split(".")[0] in ("relax", "solvers", "apricot", "submodlib"):
                     names = [a.name for a in node.names if a.name.startswith("_")]
                     assert not names, f"{path.name}:{node.lineno} imports {names}"
 
