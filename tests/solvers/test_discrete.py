@@ -8,6 +8,7 @@ solves a whole batch of cost rows for one ``(f, k, lam)``; the references loop p
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from dataclasses import dataclass
@@ -830,3 +831,44 @@ def test_grouped_bad_costs_give_the_usual_errors(name):
         solver([0.0] * 4)
     with pytest.raises(ValueError, match="w"):
         solver(torch.tensor([0.0, math.nan, 0.0, 0.0]))
+
+
+# ------------------------------------------------------- the compiled greedy of coverage
+def _compiled_everywhere(f: relax.SetFunction) -> relax.SetFunction:
+    """``f`` planning the compiled greedy at any size (the suites' functions are small)."""
+    f.tuning = dataclasses.replace(f.tuning, greedy_compiled_min_elements=0)
+    return f
+
+
+@pytest.mark.parametrize("name", ("csg", "greedy", "distorted-greedy"))
+def test_compiled_greedy_matches_reference(name, suite, grouped_suite):
+    from relax._kernels import greedy_compiled
+
+    if not greedy_compiled.available():
+        pytest.skip("numba is not importable here, so the compiled greedy cannot run")
+    failures, checked = [], 0
+    for case in [c for c in (*suite, *grouped_suite)
+                 if c.inst.kind in ("coverage", "probabilistic")]:
+        f = case.inst.f
+        before = f.tuning
+        try:
+            _compiled_everywhere(f)
+            assert f.plan((1, f.n), torch.float64, torch.device("cpu")).greedy == "compiled"
+            grouped = isinstance(case, GroupedCase)
+            got = solve_grouped(name, case) if grouped else solve(name, case)
+        finally:
+            f.tuning = before
+        for row in range(case.W.shape[0]):
+            if grouped:
+                want = reference_grouped_by_name(name, case.inst.value, case.W[row], case.k,
+                                                 case.lam, case.ids, case.caps)
+                text = case.describe(row, got[row], want)
+            else:
+                want = reference(name, case.inst.value, case.W[row], case.k, case.lam)
+                text = describe(case, row, got[row], want)
+            checked += 1
+            if not np.array_equal(got[row].astype(bool), want):
+                failures.append(text)
+    assert checked >= 300
+    assert not failures, f"{len(failures)}/{checked} mismatches, e.g.\n" + "\n".join(
+        failures[:5])
