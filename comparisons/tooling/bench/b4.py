@@ -360,6 +360,17 @@ SUBMODLIB_TARGETS = (
 )
 
 
+def _submodlib_note(result: dict[str, Any]) -> str:
+    """The submodlib part's skip reason, or its selections and closest ties."""
+    if "submodlib_skipped" in result:
+        return f"The submodlib part was skipped: {result['submodlib_skipped']}"
+    ties = ", ".join(f"{r['closest_tie']:.3g} (n = {r['n']}, batch {r['batch']})"
+                     for r in result["submodlib_rows"])
+    same = all(r["identical_greedy"] and r["identical_csg"] for r in result["submodlib_rows"])
+    return (f"Selections identical to submodlib's: {'yes' if same else 'no'}; closest ties "
+            f"(relative gap of the two best gains along its selection): {ties}.")
+
+
 def _row(m: Measured) -> dict[str, Any]:
     peer: Peer = m.instance.value
     ours = m.seconds("greedy (ours)")
@@ -423,7 +434,7 @@ def _ties_note(result: dict[str, Any]) -> str:
 
 
 B4 = Benchmark(
-    name="B4", title="a peer: greedy max coverage against apricot",
+    name="B4", title="a peer: greedy max coverage against apricot and submodlib",
     parts={"peer": Part(_instances, CASES, rounds={"": "b4_repeats"}, together=False),
            "submodlib": Part(_submodlib_instances, SUBMODLIB_CASES,
                              rounds={"": "b4_submodlib_repeats"}, together=False)},
@@ -465,6 +476,6 @@ B4 = Benchmark(
         "(float32) timed in the same rounds. closest_tie: along submodlib's selection, the "
         "smallest relative gap between the best and the second-best gain (float64): near 0 "
         "a tie that float32 rounding may break either way, explaining a different selection.",
-        lambda r: r.get("submodlib_skipped", "submodlib ran: see submodlib_rows."),
+        lambda r: _submodlib_note(r),
     ),
 )

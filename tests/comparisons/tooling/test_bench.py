@@ -351,7 +351,7 @@ def test_b4_without_submodlib_skips_its_part_only(tmp_path: Path,
     assert result["submodlib_rows"] == []
     check_b4_submodlib(result)
     text = (tmp_path / "bench.md").read_text()
-    assert "submodlib-py is not importable" in text
+    assert "- The submodlib part was skipped: submodlib-py is not importable" in text
     assert "submodlib LazyGreedy (ms/inst.)" not in text
 
 
