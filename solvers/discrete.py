@@ -25,6 +25,13 @@ just added (same selections as re-evaluating ``f.gains(mask)``; scores that tie 
 the updates' rounding are settled from freshly summed gains, lowest index first), other
 functions re-evaluate. Lazy CSG refreshes stale upper bounds with ``f.gains_at``, which
 coverage functions evaluate locally.
+
+Where ``f.plan`` says ``greedy == "compiled"`` (coverage on CPU in float32/64, from
+``tuning.greedy_compiled_min_elements`` elements), :func:`greedy_select` hands the whole
+loop to ``f.compiled_greedy`` instead: each row's steps in one compiled call with lazy
+evaluations (Minoux 1978), the gains summed as the torch loop settles its near ties, so
+the selections are the torch loop's bit for bit; the torch loop stays the reference
+(``compiled=False``).
 """
 
 from __future__ import annotations

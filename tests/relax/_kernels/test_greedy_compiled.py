@@ -99,6 +99,22 @@ def _cases(seed: int, count: int, n_range: tuple[int, int], grouped: bool):
             _costs(rng, f, shape, integer)
 
 
+def test_the_cases_cover_the_corners():
+    plain = list(_cases(7, 48, (1, 40), grouped=False))
+    grouped = list(_cases(11, 48, (1, 30), grouped=True))
+    for cases in (plain, grouped):
+        problems = [p for _, p, _ in cases]
+        assert any(p.k == 0 for p in problems) and any(p.k > p.n for p in problems)
+        assert any(p.lam == 0 for p in problems) and any(p.lam > 0 for p in problems)
+        assert sum((w < 0).any() for _, _, w in cases) >= 5
+        assert any(w.ndim == 3 for _, _, w in cases)
+        assert {type(f).__name__ for f, _, _ in cases} == {"WeightedCoverage",
+                                                           "ProbabilisticCoverage"}
+    sizes = {int(s) for _, p, _ in grouped for s in np.bincount(p.groups.numpy())}
+    assert sizes == {1, 2, 3, 4, 5}
+    assert {int(c) for _, p, _ in grouped for c in p.capacity} == {1, 2}
+
+
 def _check_against_torch(problem: Problem, W: torch.Tensor, variant: str) -> torch.Tensor:
     """The compiled selections, asserted equal to both torch states' (incremental and
     re-evaluated gains)."""
