@@ -185,7 +185,7 @@ def greedy_rows(tables: tuple[np.ndarray, ...], unit: bool, penalty: torch.Tenso
     ``penalty``'s shape and dtype.
     """
     if numba is None:
-        raise ValueError("compiled: the compiled greedy needs numba, which is not installed")
+        raise ValueError("compiled: numba is not installed (the compiled greedy needs it)")
     dtype = penalty.dtype
     if dtype not in DTYPES or penalty.device.type != "cpu":
         raise ValueError(f"the compiled greedy runs float32/64 on CPU, got {dtype} on "
