@@ -77,6 +77,12 @@ def _build(n: int, m: int, nnz: int, kind: str, seed: int) -> Any:
     return ProbabilisticCoverage(incidence)
 
 
+def _plan_without_compiled_greedy(setting: Setting) -> Any:
+    # The default setting's function is its own (built for planning only): tune it.
+    _tuned(setting.f, greedy_compiled_min_elements=_HUGE)
+    return _plan(setting)
+
+
 def _columns_planned(setting: Setting) -> str:
     from relax import tuning
 
@@ -85,13 +91,26 @@ def _columns_planned(setting: Setting) -> str:
 
 
 CHOICES: dict[str, Choice] = {
+    "greedy-compiled": Choice(
+        field="greedy_compiled_min_elements", kernels=("compiled", "torch"),
+        force=lambda f, k: _tuned(f, greedy_compiled_min_elements=0 if k == "compiled"
+                                  else _HUGE),
+        planned=lambda s: "compiled" if _plan(s).greedy == "compiled" else "torch",
+        solver="csg",
+        points=lambda tiny: [(30, 300, 600, 1), (30, 300, 600, 64), (60, 600, 1200, 1),
+                             (60, 600, 1200, 64), (100, 1000, 2000, 1), (100, 1000, 2000, 64),
+                             (1000, 10_000, 20_000, 16)][: 2 if tiny else None]),
+    # The torch greedy states, where the compiled greedy does not run (other devices,
+    # numba missing): planned as if it were absent.
     "greedy-incremental": Choice(
         field="greedy_incremental_entries",
         kernels=("incremental", "reevaluate"),
         force=lambda f, k: _tuned(f, greedy_incremental_entries=0,
-                                  greedy_incremental_min_elements=0)
-        if k == "incremental" else _tuned(f, greedy_incremental_entries=_HUGE),
-        planned=lambda s: _plan(s).greedy, solver="csg",
+                                  greedy_incremental_min_elements=0,
+                                  greedy_compiled_min_elements=_HUGE)
+        if k == "incremental" else _tuned(f, greedy_incremental_entries=_HUGE,
+                                          greedy_compiled_min_elements=_HUGE),
+        planned=lambda s: _plan_without_compiled_greedy(s).greedy, solver="csg",
         points=lambda tiny: [(30, 300, 600, 4), (30, 300, 600, 256), (100, 1000, 2000, 2),
                              (100, 1000, 2000, 64), (200, 2000, 4000, 16),
                              (200, 2000, 4000, 128), (400, 4000, 8000, 4),
