@@ -103,6 +103,11 @@ class ConvexOptions:
         n_jobs: threads solving (and differentiating) rows in parallel. ``1`` (serial) by
             default: extra threads gained little and noisily on 2 cores, and a training
             loop usually has other uses for the cores.
+        fallback: with ``solver="CLARABEL"``, re-solve a row CLARABEL leaves unsolved
+            ("Optimal Inaccurate", its iteration limit) with ``"SCS"`` at ``eps`` (default
+            1e-8), which converges where the interior point stalls on near-degenerate
+            programs; ``None``: such a row raises ``SolverError`` at once. Rows that fell
+            back are counted in the solver's ``fallback_rows``.
     """
 
     gamma: float = 1.0
@@ -112,6 +117,7 @@ class ConvexOptions:
     feas_tol: float | None = None
     mode: Literal["lsqr", "lsmr", "dense"] = "lsqr"
     n_jobs: int = 1
+    fallback: Literal["SCS"] | None = "SCS"
 
     def validate(self) -> None:
         """Finite ``gamma >= 0``; positive finite ``eps`` and ``feas_tol``; counts >= 1."""
@@ -134,10 +140,12 @@ class ConvexOptions:
         """The bound violation accepted in effect."""
         return self.feas_tol if self.feas_tol is not None else max(1e-6, 100 * self.tolerance)
 
-    def solver_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments for diffcp's ``solve_internal`` (passed on to the solver)."""
-        eps = self.tolerance
-        if self.solver == "CLARABEL":
+    def solver_kwargs(self, solver: str | None = None) -> dict[str, Any]:
+        """Keyword arguments for diffcp's ``solve_internal`` (passed on to ``solver``, by
+        default the ``solver`` option)."""
+        solver = solver or self.solver
+        eps = self.eps if self.eps is not None else _DEFAULT_EPS[solver]
+        if solver == "CLARABEL":
             kwargs: dict[str, Any] = {"tol_gap_abs": eps, "tol_gap_rel": eps, "tol_feas": eps}
             if self.max_iters is not None:
                 kwargs["max_iter"] = self.max_iters
@@ -202,6 +210,9 @@ class _DiffcpRows:
         self.max_iters = options.max_iters
         self.mode = options.mode
         self.n_jobs = options.n_jobs
+        self.fallback = options.fallback if options.solver == "CLARABEL" else None
+        self.fallback_kwargs = options.solver_kwargs(self.fallback) if self.fallback else {}
+        self.fallback_rows = 0  # rows re-solved by the fallback solver, over all calls
 
     def setup(self, ctx: Any) -> None:
         """Keep the canonical structure: CSC indices of ``[-A | b]`` and the cone sizes."""
@@ -223,15 +234,26 @@ class _DiffcpRows:
         """No use for raw parameter values."""
 
     # ------------------------------------------------------------------ forward
-    def _status(self, result: dict[str, Any]) -> str:
+    def _status(self, result: dict[str, Any], method: str) -> str:
         status = str(result["info"]["status"])
-        if self.method == "CLARABEL" and status == "Failure":
+        if method == "CLARABEL" and status == "Failure":
             limit = self.max_iters if self.max_iters is not None else _CLARABEL_MAX_ITER
             if int(result["info"].get("iter", -1)) >= limit:
                 status = "MaxIterations"  # CLARABEL's name; diffcp maps it to "Failure"
         return status
 
     def _solve_row(self, q: np.ndarray, a: np.ndarray, needs_grad: bool) -> _Row:
+        row = self._solve_row_with(q, a, needs_grad, self.method, self.kwargs)
+        if row.x is None and self.fallback is not None:
+            again = self._solve_row_with(q, a, needs_grad, self.fallback, self.fallback_kwargs)
+            if again.x is not None:
+                self.fallback_rows += 1
+                return again
+            row.detail += f"; {self.fallback} fallback: {again.detail}"
+        return row
+
+    def _solve_row_with(self, q: np.ndarray, a: np.ndarray, needs_grad: bool, method: str,
+                        kwargs: dict[str, Any]) -> _Row:
         from diffcp import cone_program
 
         data = sp.csc_matrix((a, *self.structure), shape=self.shape)
@@ -239,19 +261,18 @@ class _DiffcpRows:
         try:
             if needs_grad:
                 result = cone_program.solve_and_derivative_internal(
-                    A, b, c, self.cones, solve_method=self.method, mode=self.mode,
-                    **self.kwargs)
+                    A, b, c, self.cones, solve_method=method, mode=self.mode, **kwargs)
             else:
                 A.eliminate_zeros()
                 result = cone_program.solve_internal(
-                    A, b, c, self.cones, solve_method=self.method, **self.kwargs)
+                    A, b, c, self.cones, solve_method=method, **kwargs)
         except Exception as err:  # diffcp raises for SCS failures, the solvers for bad data
             found = _SCS_STATUS.search(str(err))
             status = found.group(1) if found else f"error ({type(err).__name__})"
             return _Row(status=status, detail=f"{type(err).__name__}: {err}")
-        status = self._status(result)
+        status = self._status(result, method)
         if status.lower() != "solved":
-            return _Row(status=status, detail=f"{self.method} returned status {status!r} "
+            return _Row(status=status, detail=f"{method} returned status {status!r} "
                         f"after {result['info'].get('iter', '?')} iterations")
         return _Row(status=status, x=np.asarray(result["x"]), y=np.asarray(result["y"]),
                     adjoint=result.get("DT"))
@@ -406,6 +427,12 @@ class ConvexRelaxationSolver(Solver):
         self._layer()
         return self._cache["program"]
 
+    @property
+    def fallback_rows(self) -> int:
+        """Rows the ``fallback`` solver re-solved so far (0 before the first call)."""
+        interface = self._cache.get("interface")
+        return 0 if interface is None else interface.fallback_rows
+
     def group_matrix(self) -> sp.csr_matrix:
         """The constant 0/1 membership matrix ``A`` ``(G, n)``: ``A[r, j] = 1`` iff element
         ``j`` is in group ``r`` (the problem must have groups)."""
@@ -436,7 +463,7 @@ class ConvexRelaxationSolver(Solver):
         if not program.is_dcp(dpp=True):
             raise ValueError(f"{self.name}: {type(self.problem.f).__name__}.{self.relaxation} "
                              f"does not give a DPP-compliant concave program")
-        interface = _interface_class()(self.options)
+        interface = self._cache["interface"] = _interface_class()(self.options)
         return program, CvxpyLayer(program, parameters=[cost], variables=[x], solver=interface)
 
     def _solve(self, w: torch.Tensor) -> torch.Tensor:

@@ -405,6 +405,41 @@ def test_failing_row_is_named_with_its_status(rng, random_instance, monkeypatch)
     assert err.value.status == "infeasible" and err.value.rows == [2]
 
 
+@pytest.mark.parametrize("fallback", ["SCS", None])
+def test_clarabel_failure_falls_back_to_scs(fallback, rng, random_instance,
+                                            monkeypatch) -> None:
+    """A row CLARABEL leaves unsolved is re-solved by SCS (and counted), or raises."""
+    f = instance("probabilistic", rng, random_instance)
+    problem = Problem(f, k=2, lam=1.0)
+    w = costs(f, rng, (3,))
+    original = diffcp.cone_program.solve_internal
+    clarabel_calls = []
+
+    def flaky(*args, solve_method, **kwargs):
+        if solve_method == "CLARABEL":
+            clarabel_calls.append(None)
+            if len(clarabel_calls) == 2:  # serial solves: row 1
+                result = original(*args, solve_method=solve_method, **kwargs)
+                result["info"]["status"] = "Optimal Inaccurate"
+                return result
+        return original(*args, solve_method=solve_method, **kwargs)
+
+    monkeypatch.setattr(diffcp.cone_program, "solve_internal", flaky)
+    layer = make("concave", problem, fallback=fallback)
+    if fallback is None:
+        with pytest.raises(SolverError, match="rows 1") as err:
+            layer(w)
+        assert err.value.status == "Optimal Inaccurate" and layer.fallback_rows == 0
+        return
+    x = layer(w)
+    assert layer.fallback_rows == 1
+    clarabel = make("concave", problem, fallback=None)
+    scs = make("concave", problem, solver="SCS")
+    monkeypatch.setattr(diffcp.cone_program, "solve_internal", original)
+    torch.testing.assert_close(x[1], scs(w)[1], rtol=0, atol=1e-6)
+    torch.testing.assert_close(x[[0, 2]], clarabel(w)[[0, 2]], rtol=0, atol=0)
+
+
 @pytest.mark.parametrize(("value", "status"), [(float("nan"), "non-finite solution"),
                                                (1.5, "infeasible solution")])
 def test_bad_answers_raise_instead_of_returning(value: float, status: str, rng,
