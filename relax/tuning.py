@@ -72,7 +72,7 @@ class Tuning:
         "below this many incidences the compiled D-CSG kernels take at most "
         "fused_small_rows rows")
     fused_small_rows: int = _cutoff(
-        16, "B5 fused-rows", "the largest batch sent to the compiled kernels on small functions")
+        8, "B5 fused-rows", "the largest batch sent to the compiled kernels on small functions")
     fused_few_rows: int = _cutoff(
         8, "B5 fused-rows", "on larger functions the compiled kernels take up to this many rows")
     fused_dense_incidences: int = _cutoff(

@@ -141,7 +141,7 @@ CHOICES: dict[str, Choice] = {
         field="fused_small_rows", kernels=("fused", "torch"),
         force=lambda f, k: f, planned=lambda s: "fused" if _fused_planned(s) else "torch",
         solver="dcsg", backward=True, option="fused",
-        points=lambda tiny: [(15, 60, 412, 16), (15, 60, 412, 32), (1000, 10_000, 10_000, 8),
+        points=lambda tiny: [(15, 60, 412, 8), (15, 60, 412, 16), (1000, 10_000, 10_000, 8),
                              (1000, 10_000, 10_000, 32), (1000, 10_000, 100_000, 8),
                              (1000, 10_000, 100_000, 64), (1000, 10_000, 100_000, 256)
                              ][: 2 if tiny else None]),
