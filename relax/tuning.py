@@ -42,10 +42,10 @@ class Tuning:
         200, "B5 greedy-incremental",
         "below this many elements re-evaluating every gain beats the incremental update")
     greedy_compiled_min_elements: int = _cutoff(
-        64, "B5 greedy-compiled",
+        0, "B5 greedy-compiled",
         "coverage greedy solvers on CPU (float32/64, numba importable) run the compiled "
         "lazy greedy from this many elements, the torch loop over the greedy state below "
-        "(a guess: to be measured)")
+        "(B5: the compiled greedy is 5-17x faster from n = 30 up)")
     tree_block_entries: int = _cutoff(
         1 << 20, "B2 dcsg (probabilistic)",
         "leave-one-out trees on CPU: blocks of about this many padded entries x rows")

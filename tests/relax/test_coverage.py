@@ -95,8 +95,10 @@ def _tuned(f: relax.SetFunction, **cutoffs: int) -> relax.SetFunction:
 
 
 def _forced_incremental(f: relax.SetFunction) -> relax.SetFunction:
-    # The coverage state switches on above size cut-offs; tests use small instances.
-    f = _tuned(f, greedy_incremental_entries=0, greedy_incremental_min_elements=0)
+    # The coverage state switches on above size cut-offs; tests use small instances. The
+    # torch loop over it, not the compiled greedy (tests/relax/_kernels compares those).
+    f = _tuned(f, greedy_incremental_entries=0, greedy_incremental_min_elements=0,
+               greedy_compiled_min_elements=1 << 40)
     assert f.plan((1, f.n), torch.float64, torch.device("cpu")).greedy == "incremental"
     return f
 

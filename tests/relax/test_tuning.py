@@ -38,7 +38,12 @@ def test_weighted_coverage_plan_follows_its_cutoffs() -> None:
     f = _coverage()
     small = f.plan((2, f.n), torch.float32, CPU)
     assert small.gains_vjp == "sparse-products" and small.zero_counts == "products"
-    assert small.greedy == "reevaluate"  # n = 40 < greedy_incremental_min_elements
+    # The compiled greedy on CPU from greedy_compiled_min_elements (0) where numba is;
+    # the torch loop's state otherwise: n = 40 < greedy_incremental_min_elements.
+    from relax._kernels import greedy_compiled
+
+    assert small.greedy == ("compiled" if greedy_compiled.available() else "reevaluate")
+    assert f.plan((2, f.n), torch.float32, META).greedy == "reevaluate"
     width = int((f.matrix().sum(axis=0) > 0).sum()) + f.n
     assert small.block_rows == max(TUNING.sparse_min_block_rows,
                                    TUNING.sparse_block_entries // width)
@@ -47,7 +52,8 @@ def test_weighted_coverage_plan_follows_its_cutoffs() -> None:
     assert f.plan((rows - 1, f.n), torch.float32, CPU).zero_counts == "products"
     assert f.plan((2, f.n), torch.float32, META).block_rows is None  # blocks on CPU only
     f.tuning = dataclasses.replace(TUNING, greedy_incremental_entries=0,
-                                   greedy_incremental_min_elements=0, local_zero_entries=0)
+                                   greedy_incremental_min_elements=0, local_zero_entries=0,
+                                   greedy_compiled_min_elements=1 << 40)
     forced = f.plan((2, f.n), torch.float32, CPU)
     assert forced.greedy == "incremental" and forced.zero_counts == "local"
     assert _coverage().plan((2, 40), torch.float32, CPU) == small  # per instance only

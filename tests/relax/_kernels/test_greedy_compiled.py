@@ -258,6 +258,8 @@ def test_plan_picks_the_compiled_greedy_on_cpu_from_its_cutoff():
     p = relax.ProbabilisticCoverage(rng.uniform(0, 1, (70, 30)))
     assert p.plan((1, p.n), torch.float64, CPU).greedy == expected
     small = relax.ProbabilisticCoverage(rng.uniform(0, 1, (5, 30)))
+    assert small.plan((1, 5), torch.float64, CPU).greedy == expected  # from 0 elements
+    _tuned(small, greedy_compiled_min_elements=6)
     assert small.plan((1, 5), torch.float64, CPU).greedy == "reevaluate"
 
 
