@@ -232,6 +232,15 @@ def _step_in_place(gains: torch.Tensor, s: torch.Tensor, penalty: torch.Tensor, 
     rest = torch.rsub(s, 1)
     logits = torch.empty(s.shape[:-1] + (s.shape[-1] + 1,), dtype=s.dtype, device=s.device)
     torch.addcmul(gains, penalty, rest, value=-1, out=logits[..., :-1])
+    p, q = _choose_in_place(logits, tau, hard, noise)
+    return torch.addcmul(s, q[..., :-1], rest), rest, p, q
+
+
+def _choose_in_place(logits: torch.Tensor, tau: float, hard: bool,
+                     noise: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(p, q)`` from logits whose last (stop) column is still to be set: stop logit 0,
+    noise added, ``p = softmax(logits / tau)`` (``logits`` overwritten), ``q`` the choice
+    (``p``, or its one-hot argmax with ``hard``)."""
     logits[..., -1:].zero_()
     if noise is not None:
         logits.add_(noise)
@@ -239,7 +248,7 @@ def _step_in_place(gains: torch.Tensor, s: torch.Tensor, penalty: torch.Tensor, 
     q = p
     if hard:
         q = torch.zeros_like(p).scatter_(-1, p.argmax(-1, keepdim=True), 1.0)
-    return torch.addcmul(s, q[..., :-1], rest), rest, p, q
+    return p, q
 
 
 def _grouped_step_in_place(gains: torch.Tensor, s: torch.Tensor, penalty: torch.Tensor,
@@ -251,13 +260,7 @@ def _grouped_step_in_place(gains: torch.Tensor, s: torch.Tensor, penalty: torch.
     d = torch.addcmul(gains, penalty, rest, value=-1)
     logits = torch.empty(s.shape[:-1] + (s.shape[-1] + 1,), dtype=s.dtype, device=s.device)
     torch.mul(rho, d, out=logits[..., :-1])
-    logits[..., -1:].zero_()
-    if noise is not None:
-        logits.add_(noise)
-    p = torch.softmax(logits.div_(tau), dim=-1)
-    q = p
-    if hard:
-        q = torch.zeros_like(p).scatter_(-1, p.argmax(-1, keepdim=True), 1.0)
+    p, q = _choose_in_place(logits, tau, hard, noise)
     return s + q[..., :-1] * (rho * rest), rest, p, q, d
 
 
