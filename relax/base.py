@@ -51,6 +51,8 @@ class SetFunction(ABC):
     * ``has_coverage_layout``: ``coverage_layout()`` gives the CSR arrays of a weighted
       coverage function (:class:`~relax.coverage.CoverageLayout`), for row-by-row
       compiled kernels.
+    * ``has_compiled_greedy``: ``compiled_greedy`` runs the greedy solvers' whole loop in
+      one compiled call (coverage functions), where :meth:`plan` says ``"compiled"``.
 
     Data tensors are stored once and copied to the input's device and dtype on first
     use (cached), so one function object serves CPU and GPU callers alike.
@@ -63,6 +65,7 @@ class SetFunction(ABC):
     has_concave_relaxation: ClassVar[bool] = False
     has_closed_form_vjp: ClassVar[bool] = False
     has_coverage_layout: ClassVar[bool] = False
+    has_compiled_greedy: ClassVar[bool] = False
     exact_multilinear: bool = True
     tuning: Tuning = TUNING
 

@@ -3,7 +3,7 @@
 With ``P_u = prod_i (1 - p_iu x_i)``: ``F(x) = sum_u a_u (1 - P_u(x))`` and
 ``gains_j(x) = (1 - x_j) sum_u a_u p_ju prod_{i != j} (1 - p_iu x_i)``, the leave-one-out
 product taken as exclusive prefix times suffix products, never by division, so ``x_i = 1``
-and ``p = 1`` stay finite (the machinery is :class:`relax.coverage._TargetProducts`'s).
+and ``p = 1`` stay finite (the machinery is :class:`relax._target_products._TargetProducts`'s).
 
 Reference: El-Arini, Veda, Shahaf, Guestrin, "Turning down the noise in the
 blogosphere", KDD 2009.
@@ -20,7 +20,7 @@ import scipy.sparse as sp
 import torch
 
 from relax._kernels.row_products import RowProducts
-from relax.coverage import _LOG_MISS_FLOOR, _leave_one_out, _TargetProducts
+from relax._target_products import _LOG_MISS_FLOOR, _leave_one_out, _TargetProducts
 from relax.incidence import read_entries, read_weights
 from relax.tuning import KernelPlan
 

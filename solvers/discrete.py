@@ -43,7 +43,7 @@ import math
 import numpy as np
 import torch
 
-from relax.base import GreedyState
+from relax.base import GreedyState, SetFunction
 from solvers.base import Solver
 from solvers.problem import Problem
 from solvers.registry import register
@@ -114,14 +114,14 @@ def greedy_select(problem: Problem, w: torch.Tensor, cost_scale: float,
     return state.mask
 
 
-def _run_compiled(f: object, w: torch.Tensor, wanted: bool | None) -> bool:
+def _run_compiled(f: SetFunction, w: torch.Tensor, wanted: bool | None) -> bool:
     """Whether :func:`greedy_select` runs ``f.compiled_greedy`` on ``w`` (see ``compiled``)."""
     if wanted is False:
         return False
     if wanted is None:
         return (w.device.type == "cpu"
                 and f.plan(tuple(w.shape), w.dtype, w.device).greedy == "compiled")
-    if not (callable(getattr(f, "compiled_greedy", None)) and w.device.type == "cpu"
+    if not (f.has_compiled_greedy and w.device.type == "cpu"
             and w.dtype in (torch.float32, torch.float64)):
         raise ValueError(f"compiled: the compiled greedy runs coverage functions on float32/64 "
                          f"costs on CPU, not {f!r} on {w.dtype} costs on {w.device}")

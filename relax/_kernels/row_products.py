@@ -8,7 +8,7 @@ With the factor ``F_e = 1 - p_e x_i`` of each entry ``e = (i, u)``, the miss pro
 
 where ``A_w`` is the ``(n, m)`` incidence holding the values ``w`` (rows by element) and
 ``A^T_w`` its transpose (rows by target). This is the leave-one-out form of
-:meth:`relax.coverage._TargetProducts._gains_vjp` (``D_lu = (P_u / F_lu) (S_u - y_l p_lu /
+:meth:`relax._target_products._TargetProducts._gains_vjp` (``D_lu = (P_u / F_lu) (S_u - y_l p_lu /
 F_lu)``) with the products divided out. It is valid when no factor is 0, i.e. no entry
 with ``p_e = 1`` (in the working dtype) meets ``x_i = 1``: the caller checks
 (:meth:`RowProducts.has_zero_factor`) and keeps the division-free trees otherwise.

@@ -350,7 +350,7 @@ def test_weighted_coverage_blocks_by_operand_size_not_padded_entries():
     like = torch.zeros(5, f.n)
     assert f.block_rows(like) == max(32, f.tuning.sparse_block_entries // width)
     # The trees' rule counts padded entries: far fewer rows than the products need.
-    trees_rule = relax.coverage._TargetProducts._plan(f, (5, f.n), like.dtype,
+    trees_rule = relax._target_products._TargetProducts._plan(f, (5, f.n), like.dtype,
                                                       like.device).block_rows
     assert trees_rule < f.block_rows(like)
     # A huge instance still gets the floor of 32 rows, never a block of 1 or 2.

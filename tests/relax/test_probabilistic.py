@@ -154,7 +154,7 @@ def test_probabilistic_row_products_match_autograd_and_keep_trees_at_zero_factor
     _check_gains_vjp(f, x0, rng)
     # The same values as the division-free trees.
     gains, vjp = f.gains_vjp(x0)
-    tree_gains, tree_vjp = relax.coverage._TargetProducts._gains_vjp(f, x0)
+    tree_gains, tree_vjp = relax._target_products._TargetProducts._gains_vjp(f, x0)
     v = torch.from_numpy(rng.standard_normal(x0.shape))
     torch.testing.assert_close(gains, tree_gains, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(vjp(v), tree_vjp(v), rtol=1e-9, atol=1e-9)
@@ -201,7 +201,7 @@ def test_probabilistic_row_products_float32_at_scale():
     x64 = torch.from_numpy(rng.uniform(0.0, 0.95, 600))
     x64[:10] = 1.0
     v64 = torch.from_numpy(rng.standard_normal(600))
-    want_gains, want_vjp = relax.coverage._TargetProducts._gains_vjp(f, x64)
+    want_gains, want_vjp = relax._target_products._TargetProducts._gains_vjp(f, x64)
     gains, vjp = f.gains_vjp(x64.float())
     torch.testing.assert_close(gains.double(), want_gains, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(vjp(v64.float()).double(), want_vjp(v64), rtol=1e-5, atol=1e-4)
