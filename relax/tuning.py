@@ -67,20 +67,26 @@ class Tuning:
     row_product_min_nnz: int = _cutoff(
         30_000, "B5 row-products",
         "from this many incidences probabilistic coverage goes row by row at any batch")
-    fused_small_nnz: int = _cutoff(
-        10_000, "B5 fused-rows",
-        "below this many incidences the compiled D-CSG kernels take at most "
-        "fused_small_rows rows")
-    fused_small_rows: int = _cutoff(
-        8, "B5 fused-rows", "the largest batch sent to the compiled kernels on small functions")
-    fused_few_rows: int = _cutoff(
-        8, "B5 fused-rows", "on larger functions the compiled kernels take up to this many rows")
-    fused_dense_incidences: int = _cutoff(
-        50, "B5 fused-rows",
-        "a function with at least this many incidences per element is dense: the compiled "
-        "kernels also take its batches of fused_dense_min_rows rows or more")
-    fused_dense_min_rows: int = _cutoff(
-        128, "B5 fused-rows", "see fused_dense_incidences")
+    # D-CSG's engines, as a cost model (picoseconds) fitted by non-negative least squares
+    # to B5 fused-rows' times: the compiled kernels cost per row and step about their
+    # softmax over the elements, the torch path a fixed cost per step over the incidences
+    # that its rows share, plus a smaller cost per row.
+    fused_call_ps: int = _cutoff(
+        400_000_000, "B5 fused-rows", "compiled D-CSG: the cost of one call (all its rows)")
+    fused_row_step_ps: int = _cutoff(
+        4_400_000, "B5 fused-rows", "compiled D-CSG: per row and step")
+    fused_element_step_ps: int = _cutoff(
+        68_000, "B5 fused-rows", "compiled D-CSG: per row, step and element")
+    fused_incidence_step_ps: int = _cutoff(
+        70, "B5 fused-rows", "compiled D-CSG: per row, step and incidence")
+    torch_step_ps: int = _cutoff(
+        490_000_000, "B5 fused-rows", "torch D-CSG: per step, whatever the batch")
+    torch_shared_incidence_step_ps: int = _cutoff(
+        3_400, "B5 fused-rows", "torch D-CSG: per step and incidence, whatever the batch")
+    torch_element_step_ps: int = _cutoff(
+        36_000, "B5 fused-rows", "torch D-CSG: per row, step and element")
+    torch_incidence_step_ps: int = _cutoff(
+        400, "B5 fused-rows", "torch D-CSG: per row, step and incidence")
     bag_columns: int = _cutoff(
         16, "B5 bag-columns",
         "sparse products of at least this many columns on CPU go through embedding_bag, "

@@ -99,9 +99,9 @@ class DifferentiableCSG(Solver):
             in the forward pass, the softmax's gradient in the backward pass.
         seed: an int seed or a ``torch.Generator`` for the noise.
         fused: the compiled kernels of :mod:`solvers.dcsg_fused` (weighted coverage on
-            CPU without groups, row by row: only what each step changes is touched).
-            ``None`` (default)
-            uses them where they apply and the batch is small (:func:`fused_planned`),
+            CPU without groups: only what each step changes is touched). ``None``
+            (default) uses them where they apply and their modelled cost is no higher
+            than the torch path's (:func:`fused_planned`),
             ``False`` never (the torch path), ``True`` requires them (``ValueError`` where
             they do not apply).
     """
@@ -183,7 +183,7 @@ class DifferentiableCSG(Solver):
         if why is not None and wanted:
             raise ValueError(f"fused: the compiled D-CSG kernels do not apply here: {why}")
         if why is None and wanted is None:
-            return fused_planned(self.problem.f, w[..., 0].numel())
+            return fused_planned(self.problem.f, w[..., 0].numel(), self.problem.budget)
         return why is None
 
     def _noise(self, w: torch.Tensor) -> list[torch.Tensor]:
@@ -425,8 +425,8 @@ class _TorchEngine:
 
 
 class _FusedEngine:
-    """The compiled kernels of :mod:`solvers.dcsg_fused`, row by row (weighted coverage on
-    CPU): each step touches only what it changes."""
+    """The compiled kernels of :mod:`solvers.dcsg_fused` (weighted coverage on CPU), every
+    row in one call: each step touches only what it changes."""
 
     @staticmethod
     def forward(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
@@ -436,14 +436,11 @@ class _FusedEngine:
     @staticmethod
     def backward(problem: Problem, w: torch.Tensor, grad: torch.Tensor, tapes: Any,
                  tau: float, hard: bool) -> torch.Tensor:
-        if not tapes:
+        if tapes is None:
             return torch.zeros_like(w)
-        layout = problem.f.coverage_layout()
         n = w.shape[-1]
-        flat_w, flat_grad = w.reshape(-1, n), grad.reshape(-1, n)
-        gw = torch.stack([dcsg_fused.fused_backward(layout, flat_w[r], problem.lam, tau, hard,
-                                                    tape, flat_grad[r])
-                          for r, tape in enumerate(tapes)])
+        gw = dcsg_fused.fused_backward(problem.f.coverage_layout(), w.reshape(-1, n),
+                                       problem.lam, tau, hard, tapes, grad.reshape(-1, n))
         return gw.reshape(w.shape)
 
 
@@ -477,23 +474,26 @@ class _DCSGFunction(torch.autograd.Function):
         return gw, None, None, None, None, None
 
 
-def fused_planned(f: Any, rows: int) -> bool:
-    """Whether ``fused=None`` sends a batch of ``rows`` rows to the compiled kernels.
+def fused_planned(f: Any, rows: int, steps: int) -> bool:
+    """Whether ``fused=None`` sends a batch of ``rows`` rows (``steps`` steps) to the
+    compiled kernels: where :func:`engine_costs` finds them no costlier than the torch
+    path."""
+    fused, torch_path = engine_costs(f, rows, steps)
+    return fused <= torch_path
 
-    They run row by row at a cost per row that grows with ``n`` (each step's softmax),
-    while the torch path shares its per-step overhead among the rows and costs per row
-    what the incidences cost. So the kernels take small batches, up to
-    ``f.tuning.fused_small_rows`` rows under ``fused_small_nnz`` incidences and up to
-    ``fused_few_rows`` above; and on dense functions (at least ``fused_dense_incidences``
-    incidences per element) large batches from ``fused_dense_min_rows`` rows, where the
-    torch path's per-row cost grows with the batch (:mod:`relax.tuning`; bench case B5
-    fused-rows).
-    """
-    tuning, nnz = f.tuning, getattr(f, "nnz", 0)
-    if nnz < tuning.fused_small_nnz:
-        return rows <= tuning.fused_small_rows
-    dense = nnz >= tuning.fused_dense_incidences * f.n
-    return rows <= tuning.fused_few_rows or (dense and rows >= tuning.fused_dense_min_rows)
+
+def engine_costs(f: Any, rows: int, steps: int) -> tuple[float, float]:
+    """The modelled times (picoseconds) of the compiled kernels and the torch path on a
+    batch of ``rows`` rows: the kernels run row by row at a cost per step that grows with
+    ``n`` (each step's softmax), the torch path shares a cost per step over the
+    incidences among its rows (:mod:`relax.tuning`, the ``fused_*`` and ``torch_*``
+    fields; bench case B5 fused-rows)."""
+    t, n, nnz = f.tuning, f.n, getattr(f, "nnz", 0)
+    fused = t.fused_call_ps + rows * steps * (
+        t.fused_row_step_ps + t.fused_element_step_ps * n + t.fused_incidence_step_ps * nnz)
+    torch_path = steps * (t.torch_step_ps + t.torch_shared_incidence_step_ps * nnz + rows * (
+        t.torch_element_step_ps * n + t.torch_incidence_step_ps * nnz))
+    return float(fused), float(torch_path)
 
 
 def fused_obstacle(problem: Problem, w: torch.Tensor) -> str | None:
@@ -513,18 +513,14 @@ def fused_obstacle(problem: Problem, w: torch.Tensor) -> str | None:
 
 
 def _fused_rows(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
-                noise: list[torch.Tensor] | None) -> tuple[torch.Tensor, list[Any]]:
-    """D-CSG through the compiled kernels, row by row: ``s_k`` and the rows' tapes."""
-    layout = problem.f.coverage_layout()
+                noise: list[torch.Tensor] | None) -> tuple[torch.Tensor, Any]:
+    """D-CSG through the compiled kernels (all rows in one call): ``s_k`` and the tape
+    (``None`` for an empty batch)."""
     n, k = w.shape[-1], problem.budget
     flat = w.detach().reshape(-1, n)
     if flat.shape[0] == 0:
-        return torch.zeros_like(w), []
+        return torch.zeros_like(w), None
     steps = None if noise is None else torch.stack(noise, dim=-2).reshape(-1, k, n + 1)
-    rows, tapes = [], []
-    for r in range(flat.shape[0]):
-        s, tape = dcsg_fused.fused_forward(layout, flat[r], problem.lam, k, tau, hard,
-                                           None if steps is None else steps[r])
-        rows.append(s)
-        tapes.append(tape)
-    return torch.stack(rows).reshape(w.shape), tapes
+    s, tape = dcsg_fused.fused_forward(problem.f.coverage_layout(), flat, problem.lam, k,
+                                       tau, hard, steps)
+    return s.reshape(w.shape), tape

@@ -60,16 +60,21 @@ def available() -> bool:
 
 @dataclass
 class FusedTape:
-    """What one row's backward needs: the per-step ``1 - s`` and softmax, the choices,
-    the undo log of ``a P`` and its value after the last step."""
+    """What the backward of a batch of rows needs: per row and step ``1 - s`` and the
+    softmax, the choices, the undo log of ``a P`` and its value after the last step. The
+    rows' logs have different lengths: they are concatenated, row ``r``'s entries in
+    ``moved[moved_ptr[r]:moved_ptr[r + 1]]`` (its steps' ends relative to that start in
+    ``moved_end[r]``) and ``log_value[log_ptr[r]:log_ptr[r + 1]]``."""
 
-    rests: np.ndarray  # (k, n) working dtype: 1 - s before each step
-    probs: np.ndarray  # (k, n + 1) working dtype: the softmax, stop last
-    choice: np.ndarray  # (k,) int64: the argmax of each step's softmax (n: stop)
-    moved: np.ndarray  # (M,) int64: the coordinates whose factor moved, step by step
-    moved_end: np.ndarray  # (k,) int64: end of each step's coordinates in ``moved``
+    rests: np.ndarray  # (R, k, n) working dtype: 1 - s before each step
+    probs: np.ndarray  # (R, k, n + 1) working dtype: the softmax, stop last
+    choice: np.ndarray  # (R, k) int64: the argmax of each step's softmax (n: stop)
+    moved: np.ndarray  # (M,) int64: the coordinates whose factor moved, row by row, step by step
+    moved_ptr: np.ndarray  # (R + 1,) int64: each row's start in ``moved``
+    moved_end: np.ndarray  # (R, k) int64: end of each step's coordinates in the row's part
     log_value: np.ndarray  # (L,) working dtype: a P over their entries before each moved them
-    weighted_miss: np.ndarray  # (m',) working dtype: a P after the last step
+    log_ptr: np.ndarray  # (R + 1,) int64: each row's start in ``log_value``
+    weighted_miss: np.ndarray  # (R, m') working dtype: a P after the last step
 
 
 if numba is not None:
@@ -297,6 +302,56 @@ if numba is not None:
                     dmiss[e_tgt[q]] = 0.0
         return gw
 
+    @_jit
+    def _forward_rows_kernel(e_ptr: Any, e_tgt: Any, weights: Any, singleton: Any,
+                             penalty: Any, noise: Any, has_noise: bool, tau: float,
+                             hard: bool, tiny: float, s: Any, rests: Any, probs: Any,
+                             choice: Any, moved_end: Any, weighted_miss: Any) -> Any:
+        """:func:`_forward_kernel` on every row of a batch, in one call (a call from
+        Python costs more than a small row's work); the rows' logs concatenated."""
+        rows = s.shape[0]
+        moved_ptr = np.zeros(rows + 1, np.int64)
+        log_ptr = np.zeros(rows + 1, np.int64)
+        moved_all = np.empty(16, np.int64)
+        log_all = np.empty(64, s.dtype)
+        for r in range(rows):
+            row_noise = noise[r] if has_noise else noise[0]
+            moved, ends, log_value, miss = _forward_kernel(
+                e_ptr, e_tgt, weights, singleton, penalty[r], row_noise, has_noise, tau,
+                hard, tiny, s[r], rests[r], probs[r], choice[r])
+            moved_end[r] = ends
+            weighted_miss[r] = miss
+            a, b = moved_ptr[r], moved_ptr[r] + moved.shape[0]
+            if b > moved_all.shape[0]:
+                grown = np.empty(max(b, 2 * moved_all.shape[0]), np.int64)
+                grown[:a] = moved_all[:a]
+                moved_all = grown
+            moved_all[a:b] = moved
+            moved_ptr[r + 1] = b
+            a, b = log_ptr[r], log_ptr[r] + log_value.shape[0]
+            if b > log_all.shape[0]:
+                grown_log = np.empty(max(b, 2 * log_all.shape[0]), s.dtype)
+                grown_log[:a] = log_all[:a]
+                log_all = grown_log
+            log_all[a:b] = log_value
+            log_ptr[r + 1] = b
+        return moved_all[:moved_ptr[rows]], moved_ptr, log_all[:log_ptr[rows]], log_ptr
+
+    @_jit
+    def _backward_rows_kernel(e_ptr: Any, e_tgt: Any, t_ptr: Any, t_el: Any, weights: Any,
+                              penalty: Any, lam2: float, tau: float, hard: bool, rests: Any,
+                              probs: Any, choice: Any, moved: Any, moved_ptr: Any,
+                              moved_end: Any, log_value: Any, log_ptr: Any, final_miss: Any,
+                              grad: Any) -> Any:
+        """:func:`_backward_kernel` on every row of a batch, in one call."""
+        gw = np.empty(grad.shape, np.float64)
+        for r in range(grad.shape[0]):
+            gw[r] = _backward_kernel(
+                e_ptr, e_tgt, t_ptr, t_el, weights, penalty[r], lam2, tau, hard, rests[r],
+                probs[r], choice[r], moved[moved_ptr[r]:moved_ptr[r + 1]], moved_end[r],
+                log_value[log_ptr[r]:log_ptr[r + 1]], final_miss[r], grad[r])
+        return gw
+
 
 def _check(w: torch.Tensor) -> None:
     if w.device.type != "cpu" or w.dtype not in DTYPES:
@@ -306,36 +361,41 @@ def _check(w: torch.Tensor) -> None:
 
 def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, tau: float,
                   hard: bool, noise: torch.Tensor | None) -> tuple[torch.Tensor, FusedTape]:
-    """D-CSG's ``s_k`` for one row ``w`` (shape ``(n,)``) and its tape.
+    """D-CSG's ``s_k`` for the rows of ``w`` (shape ``(R, n)``) and their tape.
 
-    ``noise``: ``(k, n + 1)`` Gumbel noise of the steps' logits, or ``None``.
+    ``noise``: ``(R, k, n + 1)`` Gumbel noise of the steps' logits, or ``None``.
     """
     _check(w)
-    n = w.shape[-1]
+    rows, n = w.shape
     dtype = w.dtype
     np_dtype = np.float32 if dtype == torch.float32 else np.float64
     penalty = (2.0 * lam) * w.detach().to(torch.float64).numpy()
-    s = np.zeros(n, np_dtype)
-    rests = np.empty((k, n), np_dtype)
-    probs = np.zeros((k, n + 1), np_dtype)
-    choice = np.empty(k, np.int64)
-    noise_np = (np.zeros((0, 0)) if noise is None
-                else noise.detach().to(torch.float64).numpy())
+    s = np.zeros((rows, n), np_dtype)
+    rests = np.empty((rows, k, n), np_dtype)
+    probs = np.zeros((rows, k, n + 1), np_dtype)
+    choice = np.empty((rows, k), np.int64)
+    moved_end = np.empty((rows, k), np.int64)
+    miss = np.empty((rows, layout.weights.shape[0]), np_dtype)
+    noise_np = (np.zeros((1, 0, 0)) if noise is None
+                else noise.detach().to(torch.float64).reshape(rows, k, n + 1).numpy())
     tiny = float(torch.finfo(dtype).tiny)
-    moved, moved_end, log_value, miss = _forward_kernel(
+    moved, moved_ptr, log_value, log_ptr = _forward_rows_kernel(
         layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, penalty, noise_np,
-        noise is not None, float(tau), bool(hard), tiny, s, rests, probs, choice)
-    tape = FusedTape(rests, probs, choice, moved, moved_end, log_value, miss)
+        noise is not None, float(tau), bool(hard), tiny, s, rests, probs, choice, moved_end,
+        miss)
+    tape = FusedTape(rests, probs, choice, moved, moved_ptr, moved_end, log_value, log_ptr,
+                     miss)
     return torch.from_numpy(s), tape
 
 
 def fused_backward(layout: CoverageLayout, w: torch.Tensor, lam: float, tau: float,
                    hard: bool, tape: FusedTape, grad: torch.Tensor) -> torch.Tensor:
-    """The gradient with respect to one row ``w`` given the cotangent ``grad`` of ``s_k``."""
+    """The gradient with respect to the rows ``w`` (``(R, n)``) given the cotangent
+    ``grad`` of their ``s_k``."""
     penalty = (2.0 * lam) * w.detach().to(torch.float64).numpy()
-    gw = _backward_kernel(
+    gw = _backward_rows_kernel(
         layout.e_ptr, layout.e_tgt, layout.t_ptr, layout.t_el, layout.weights, penalty,
         2.0 * lam, float(tau), bool(hard), tape.rests, tape.probs, tape.choice,
-        tape.moved, tape.moved_end, tape.log_value, tape.weighted_miss,
-        grad.detach().to(torch.float64).contiguous().numpy())
+        tape.moved, tape.moved_ptr, tape.moved_end, tape.log_value, tape.log_ptr,
+        tape.weighted_miss, grad.detach().to(torch.float64).contiguous().numpy())
     return torch.from_numpy(gw).to(w.dtype)

@@ -25,8 +25,8 @@ def test_every_cutoff_names_the_bench_case_that_measures_it() -> None:
 
 @pytest.mark.parametrize("bad", [-1, 1.5, True, "8"])
 def test_a_bad_cutoff_is_a_value_error_naming_it(bad: object) -> None:
-    with pytest.raises(ValueError, match="fused_small_rows: expected a non-negative int"):
-        dataclasses.replace(TUNING, fused_small_rows=bad)
+    with pytest.raises(ValueError, match="fused_call_ps: expected a non-negative int"):
+        dataclasses.replace(TUNING, fused_call_ps=bad)
 
 
 def _coverage(n: int = 40, m: int = 200, seed: int = 0) -> relax.WeightedCoverage:

@@ -372,10 +372,13 @@ def test_without_numba_the_torch_path_runs(monkeypatch):
 
 @pytest.mark.skipif(not dcsg_fused.available(), reason=NO_NUMBA)
 def test_auto_routing_sends_large_batches_to_the_torch_path():
+    # The cost model's crossover on this function: the last batch it sends to the kernels
+    # and the next one, both run on each engine with the same result.
     rng = np.random.default_rng(61)
     problem, W = _instance(rng, 6, 14, 0.35, 3, batch=(1,))
-    limit = problem.f.tuning.fused_small_rows  # a small function (under fused_small_nnz)
-    assert fused_planned(problem.f, limit) and not fused_planned(problem.f, limit + 1)
+    f, k = problem.f, problem.budget
+    limit = next(r for r in range(1, 10**4) if not fused_planned(f, r + 1, k))
+    assert all(fused_planned(f, r, k) for r in range(1, limit + 1))
     big = W.expand(limit + 1, 6).clone().requires_grad_()
     small = W.expand(limit, 6).clone().requires_grad_()
     solver = make("dcsg", problem, noise=False)
@@ -385,19 +388,30 @@ def test_auto_routing_sends_large_batches_to_the_torch_path():
     torch.testing.assert_close(solver(big), forced(big), rtol=1e-12, atol=1e-12)
 
 
-def test_fused_plan_follows_the_tuning_table():
-    """Small functions: few rows; larger: few rows, or many rows when dense."""
+def test_fused_plan_compares_the_modelled_costs():
+    """The kernels take a batch exactly where engine_costs finds them no costlier; the
+    costs are the model's sums, term by term."""
     import dataclasses
 
     from relax import WeightedCoverage
+    from solvers.dcsg import engine_costs
 
-    f = WeightedCoverage([[0, 1, 2]] * 4)
-    f.tuning = dataclasses.replace(f.tuning, fused_small_nnz=0, fused_few_rows=2,
-                                   fused_dense_incidences=3, fused_dense_min_rows=10)
-    assert [fused_planned(f, r) for r in (1, 2, 3, 9, 10, 50)] == [
-        True, True, False, False, True, True]
-    f.tuning = dataclasses.replace(f.tuning, fused_dense_incidences=4)  # 3 per element
-    assert [fused_planned(f, r) for r in (2, 3, 10, 50)] == [True, False, False, False]
+    f = WeightedCoverage([[0, 1, 2]] * 4)  # n = 4, nnz = 12
+    f.tuning = dataclasses.replace(f.tuning, fused_call_ps=7, fused_row_step_ps=2,
+                                   fused_element_step_ps=3, fused_incidence_step_ps=5,
+                                   torch_step_ps=100, torch_shared_incidence_step_ps=11,
+                                   torch_element_step_ps=13, torch_incidence_step_ps=17)
+    rows, steps = 3, 2
+    fused, torch_path = engine_costs(f, rows, steps)
+    assert fused == 7 + rows * steps * (2 + 3 * 4 + 5 * 12)
+    assert torch_path == steps * (100 + 11 * 12 + rows * (13 * 4 + 17 * 12))
+    for r in (1, 2, 3, 5, 8, 100):
+        a, b = engine_costs(f, r, steps)
+        assert fused_planned(f, r, steps) == (a <= b)
+    # Per row the kernels cost less than the torch path here: every batch goes to them.
+    assert all(fused_planned(f, r, steps) for r in (1, 10, 1000))
+    f.tuning = dataclasses.replace(f.tuning, fused_element_step_ps=1000)
+    assert not fused_planned(f, 1, steps)
 
 
 # ------------------------------------------------------------------ partition matroids

@@ -141,12 +141,12 @@ def test_lazy_bound_keeps_every_normal_probability(dtype):
     problem, W = _instance(rng, 300, 900, 0.02, 15, batch=(1,))
     f, w = problem.f, W[0].to(dtype)
     tau = 0.002 if dtype == F64 else 0.02
-    _, tape = dcsg_fused.fused_forward(f.coverage_layout(), w, problem.lam, problem.budget,
-                                       tau, False, None)
+    _, tape = dcsg_fused.fused_forward(f.coverage_layout(), w[None], problem.lam,
+                                       problem.budget, tau, False, None)
     tiny = torch.finfo(dtype).tiny
     skipped = 0
     for t in range(problem.budget):
-        rest = torch.from_numpy(tape.rests[t]).double()
+        rest = torch.from_numpy(tape.rests[0, t]).double()
         gains = f.gains(1 - rest)
         logits = torch.cat([gains - 2 * problem.lam * w.double() * rest,
                             torch.zeros(1, dtype=F64)]) / tau
@@ -154,7 +154,7 @@ def test_lazy_bound_keeps_every_normal_probability(dtype):
         expo = torch.where(expo < tiny, 0.0, expo)
         p = expo / expo.sum()
         p = torch.where(p < tiny, 0.0, p)
-        got = torch.from_numpy(tape.probs[t]).double()
+        got = torch.from_numpy(tape.probs[0, t]).double()
         assert torch.equal(got > 0, p > 0), t
         # float32: a P is kept in float32, so logits carry ~1e-6 x gains / tau of error
         rtol = 1e-9 if dtype == F64 else 1e-3

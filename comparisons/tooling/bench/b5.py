@@ -90,6 +90,9 @@ def _columns_planned(setting: Setting) -> str:
     return "embedding-bag" if rows > 1 and rows >= tuning.TUNING.bag_columns else "csr"
 
 
+_FUSED_FUNCTIONS = [(15, 60, 412), (100, 1000, 2000), (1000, 10_000, 10_000),
+                    (300, 3000, 30_000), (1000, 10_000, 100_000), (3000, 30_000, 100_000)]
+
 CHOICES: dict[str, Choice] = {
     "greedy-compiled": Choice(
         field="greedy_compiled_min_elements", kernels=("compiled", "torch"),
@@ -137,14 +140,14 @@ CHOICES: dict[str, Choice] = {
                              (100, 1000, 9000, 32), (200, 2000, 20_000, 64),
                              (200, 2000, 30_000, 128), (300, 3000, 60_000, 64),
                              (300, 3000, 60_000, 128)][: 2 if tiny else None]),
+    # D-CSG's engines: a cost model over n, nnz and rows (relax.tuning's fused_* and
+    # torch_* fields), fitted to these points (_cost_fit); six functions, four batches.
     "fused-rows": Choice(
-        field="fused_small_rows", kernels=("fused", "torch"),
+        field="fused_*, torch_*", kernels=("fused", "torch"),
         force=lambda f, k: f, planned=lambda s: "fused" if _fused_planned(s) else "torch",
         solver="dcsg", backward=True, option="fused",
-        points=lambda tiny: [(15, 60, 412, 8), (15, 60, 412, 16), (1000, 10_000, 10_000, 8),
-                             (1000, 10_000, 10_000, 32), (1000, 10_000, 100_000, 8),
-                             (1000, 10_000, 100_000, 64), (1000, 10_000, 100_000, 256)
-                             ][: 2 if tiny else None]),
+        points=lambda tiny: [(n, m, nnz, rows) for n, m, nnz in _FUSED_FUNCTIONS
+                             for rows in (1, 8, 32, 128)][: 2 if tiny else None]),
     "bag-columns": Choice(
         field="bag_columns", kernels=("embedding-bag", "csr"),
         force=lambda f, k: f, planned=_columns_planned, solver="dcsg", backward=True,
@@ -230,7 +233,48 @@ def _result(sizes: Sizes, measured: dict[str, Any], echo: Any) -> dict[str, Any]
                          "other_over_planned": m.ratio(other, planned)})
     from relax import tuning
 
-    return {"rows": rows, "tuning": tuning.describe(tuning.TUNING)}  # the table as run
+    return {"rows": rows, "tuning": tuning.describe(tuning.TUNING),  # the table as run
+            "cost_fit": _cost_fit(measured["fused-rows"])}
+
+
+# The cost model's terms, per engine: (field, its term's multiplier from (rows, steps,
+# n, nnz)); solvers.dcsg.engine_costs evaluates the same sums.
+_COST_TERMS: dict[str, list[tuple[str, Callable[[int, int, int, int], float]]]] = {
+    "fused": [("fused_call_ps", lambda r, k, n, z: 1.0),
+              ("fused_row_step_ps", lambda r, k, n, z: r * k),
+              ("fused_element_step_ps", lambda r, k, n, z: r * k * n),
+              ("fused_incidence_step_ps", lambda r, k, n, z: r * k * z)],
+    "torch": [("torch_step_ps", lambda r, k, n, z: k),
+              ("torch_shared_incidence_step_ps", lambda r, k, n, z: k * z),
+              ("torch_element_step_ps", lambda r, k, n, z: r * k * n),
+              ("torch_incidence_step_ps", lambda r, k, n, z: r * k * z)],
+}
+
+
+def _cost_fit(measured: list[Any]) -> list[dict[str, Any]]:
+    """The D-CSG cost model fitted to this run's fused-rows times: non-negative least
+    squares on relative errors (each point's equation divided by its time), per engine;
+    the fields' values as run beside the fitted ones (picoseconds, rounded)."""
+    from scipy.optimize import nnls
+
+    from relax import tuning
+
+    out = []
+    for kernel, terms in _COST_TERMS.items():
+        design, target = [], []
+        for m in measured:
+            f = m.instance.fields
+            steps = min(f["k"], f["n"])
+            seconds = m.seconds(kernel)
+            design.append([term(f["rows"], steps, f["n"], f["nnz"]) / seconds
+                           for _, term in terms])
+            target.append(1e12)  # the times in picoseconds
+        if len(design) < len(terms):
+            continue
+        fitted, _ = nnls(np.asarray(design), np.asarray(target))
+        out += [{"name": name, "value": getattr(tuning.TUNING, name), "fitted": round(value)}
+                for (name, _), value in zip(terms, fitted, strict=True)]
+    return out
 
 
 def _settings(sizes: Sizes, measured: dict[str, Any]) -> dict[str, Any]:
@@ -254,5 +298,8 @@ B5 = Benchmark(
     targets=(Target("every point: the planned kernel within 10% of the faster "
                     "(other / planned >= 0.9)", _worst, lambda r: r >= 0.9),),
     notes=("other_over_planned < 1 marks a point where the default plan picked the slower "
-           "kernel on this machine: the cut-off (the field) would move.",),
+           "kernel on this machine: the cut-off (the field) would move.",
+           "D-CSG's engines are chosen by a cost model (solvers.dcsg.engine_costs) whose "
+           "fields the last table fits to this run's fused-rows times: copy the fitted "
+           "values into relax.tuning to retune a machine."),
 )

@@ -72,6 +72,9 @@ def _tables(name: str, result: dict[str, Any]) -> list[tuple[list[str], list[lis
             tables.append((["field", "value", "bench case", "rule"],
                            [[t["name"], t["value"], t["case"], t["rule"]]
                             for t in result["tuning"]]))
+        if result.get("cost_fit"):  # D-CSG's cost model, fitted to this run
+            tables.append((["field", "value", "fitted to this run (ps)"],
+                           [[t["name"], t["value"], t["fitted"]] for t in result["cost_fit"]]))
         return tables
     return []
 
