@@ -111,6 +111,11 @@ class _TargetProducts(SetFunction):
         self._lazy: dict[str, Any] = {}
 
     @property
+    def entries(self) -> int:
+        """``n`` plus the incidences."""
+        return self.n + self.nnz
+
+    @property
     def nnz(self) -> int:
         """Number of non-zero (element, target) incidences."""
         return self._segments.nnz
@@ -428,7 +433,8 @@ class _TargetProducts(SetFunction):
 
     def _greedy_tables(self, like: torch.Tensor) -> tuple[np.ndarray, ...]:
         """The by-element table of the compiled greedy in ``like``'s dtype (cached):
-        ``(start, count, targets, c, 1 - c, a)``, rounded as the torch states round them."""
+        ``(start, count, targets, c, 1 - c, a, gains at the empty set)``, rounded as the
+        torch states round them."""
         key = ("greedy tables", like.device, like.dtype)
         tables = self._cast_cache.get(key)
         if tables is None:
@@ -436,6 +442,7 @@ class _TargetProducts(SetFunction):
             tables = tuple(np.ascontiguousarray(t.numpy()) for t in (
                 by_e.start, by_e.count, by_e.index, by_e.coeffs, torch.rsub(by_e.coeffs, 1),
                 self._cast("a", self._weights, like)))
+            tables += (greedy_compiled.singleton_gains(tables, self._unit_coeffs),)
             self._cast_cache[key] = tables
         return tables
 

@@ -80,6 +80,12 @@ class SetFunction(ABC):
         """Ground-set size."""
         return self._n
 
+    @property
+    def entries(self) -> int:
+        """The operand entries one evaluation touches per row (``n`` here; sparse
+        functions add their incidences): the size that plans threads (:mod:`relax.threads`)."""
+        return self._n
+
     def value(self, mask: Any) -> torch.Tensor:
         """Exact ``f(S)`` for a batch of 0/1 masks: ``(..., n) -> (...)``."""
         return self._value(as_mask(mask, self._n, "mask"))

@@ -52,6 +52,11 @@ class FacilityLocation(SetFunction):
         self._segments = Segments(e, t, v, n, m, order=v)
 
     @property
+    def entries(self) -> int:
+        """``n`` plus the similarities."""
+        return self.n + self.nnz
+
+    @property
     def nnz(self) -> int:
         """Number of non-zero similarities."""
         return self._segments.nnz

@@ -91,6 +91,10 @@ class Tuning:
         16, "B5 bag-columns",
         "sparse products of at least this many columns on CPU go through embedding_bag, "
         "narrower ones through torch's CSR kernel")
+    threads_min_entries: int = _cutoff(
+        1 << 22, "B7 threads",
+        "solver calls run with one intra-op thread while rows x f.entries is below this, "
+        "with the caller's thread count from it on (relax.threads)")
     bucket_merge_padding: int = _cutoff(
         2048, "B2 dcsg (probabilistic)",
         "neighbouring buckets of the leave-one-out trees merge when that pads at most this "

@@ -15,6 +15,7 @@ import torch
 from torch import nn
 
 from relax.base import NotSupportedError
+from relax.threads import single_threaded_below
 from solvers.options import NoOptions, make_generator, parse_options
 from solvers.problem import Problem
 
@@ -69,8 +70,15 @@ class Solver(nn.Module):
         """Decide for costs ``w`` of shape ``(..., n)``; returns ``(..., n)``."""
         w = self.problem.check_costs(w)
         work = w.float() if torch.finfo(w.dtype).bits < 32 else w
-        x = self._solve(work)
+        with single_threaded_below(self.work_per_step(w), w.device, self.problem.f.tuning):
+            x = self._solve(work)
         return x.to(w.dtype)
+
+    def work_per_step(self, w: torch.Tensor) -> int:
+        """The entries one step of a call on ``w`` touches, rows x ``f.entries``: below
+        ``tuning.threads_min_entries`` the call runs with one intra-op thread
+        (:mod:`relax.threads`)."""
+        return w[..., 0].numel() * self.problem.f.entries
 
     def _solve(self, w: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError

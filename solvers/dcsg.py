@@ -56,6 +56,7 @@ from typing import Any
 import torch
 
 from relax.denormals import flush_denormals
+from relax.threads import single_threaded_below
 from relax.validation import check_real
 from solvers import dcsg_fused
 from solvers.base import Solver
@@ -469,7 +470,9 @@ class _DCSGFunction(torch.autograd.Function):
         if torch.is_grad_enabled():  # create_graph=True: replay the recorded path
             gw = _replayed_backward(ctx.problem, w, ctx.tau, ctx.hard, ctx.noise, grad)
         else:
-            with torch.no_grad():
+            f = ctx.problem.f
+            with torch.no_grad(), single_threaded_below(w[..., 0].numel() * f.entries,
+                                                        w.device, f.tuning):
                 gw = ctx.engine.backward(ctx.problem, w, grad, ctx.tape, ctx.tau, ctx.hard)
         return gw, None, None, None, None, None
 

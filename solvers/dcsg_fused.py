@@ -226,11 +226,11 @@ if numba is not None:
                          log_value: Any, final_miss: Any, grad: Any) -> Any:
         k, n = rests.shape
         m = weights.shape[0]
-        # dP and a P in the working dtype: their random reads are the backward's cost, and
-        # it grows with their footprint (float64 pairs in one array, or a step tag, cost
-        # more).
-        weighted_miss = final_miss.copy()
-        dmiss = np.zeros(m, rests.dtype)
+        # a P and dP side by side in the working dtype (miss[u, 0], miss[u, 1]): the
+        # vector-Jacobian product reads both at random targets, its main cost, and a pair
+        # shares one cache line (float64 pairs, or a step tag, cost more).
+        miss = np.zeros((m, 2), rests.dtype)
+        miss[:, 0] = final_miss
         gs = grad.copy()  # the cotangent of s after the step being undone
         gw = np.zeros(n, np.float64)
         dz = np.zeros(n, np.float64)
@@ -256,7 +256,7 @@ if numba is not None:
                 j = moved[c]
                 pos -= e_ptr[j + 1] - e_ptr[j]
                 for e in range(e_ptr[j + 1] - e_ptr[j]):
-                    weighted_miss[e_tgt[e_ptr[j] + e]] = log_value[pos + e]
+                    miss[e_tgt[e_ptr[j] + e], 0] = log_value[pos + e]
             count = 0
             dot = 0.0
             for c in range(reach[t + 1]):
@@ -270,7 +270,7 @@ if numba is not None:
                 j = support[c]
                 dz[j] = probs[t, j] * (gs[j] * rests[t, j] - dot) / tau
                 for q in range(e_ptr[j], e_ptr[j + 1]):
-                    dmiss[e_tgt[q]] += dz[j]
+                    miss[e_tgt[q], 1] += dz[j]
             # gs' = gs (1 - q) + vjp_gains(dz) + 2 lam w dz on V_t, with
             # vjp_l = -sum_{u in T_l} a_u dP_u prod_{i != l covers u} (1 - s_i).
             for c in range(reach[t]):
@@ -280,18 +280,18 @@ if numba is not None:
                 if rest > 0:
                     for q in range(e_ptr[j], e_ptr[j + 1]):
                         u = e_tgt[q]
-                        acc += dmiss[u] * weighted_miss[u]
+                        acc += miss[u, 1] * miss[u, 0]
                     acc /= rest
                 else:
                     for q in range(e_ptr[j], e_ptr[j + 1]):
                         u = e_tgt[q]
-                        if dmiss[u] == 0:
+                        if miss[u, 1] == 0:
                             continue
                         others = weights[u]
                         for r in range(t_ptr[u], t_ptr[u + 1]):
                             if t_el[r] != j:
                                 others *= rests[t, t_el[r]]
-                        acc += dmiss[u] * others
+                        acc += miss[u, 1] * others
                 q_j = (1.0 if choice[t] == j else 0.0) if hard else probs[t, j]
                 gs[j] = gs[j] - gs[j] * q_j - acc + penalty[j] * dz[j]
             for c in range(count):
@@ -299,7 +299,7 @@ if numba is not None:
                 gw[j] -= lam2 * dz[j] * rests[t, j]
                 dz[j] = 0.0
                 for q in range(e_ptr[j], e_ptr[j + 1]):
-                    dmiss[e_tgt[q]] = 0.0
+                    miss[e_tgt[q], 1] = 0.0
         return gw
 
     @_jit

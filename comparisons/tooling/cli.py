@@ -320,7 +320,7 @@ def _selected(mask: Any) -> Any:
               default=Path("runs/bench"), show_default=True)
 @click.option("--tiny", is_flag=True, help="tiny sizes (CI smoke run)")
 @click.option("--only", default=None,
-              help="comma list of benchmarks (B1,B2,B3,B4,B5,B6)")
+              help="comma list of benchmarks (B1,B2,B3,B4,B5,B6,B7)")
 def bench_cmd(out: Path, tiny: bool, only: str | None) -> None:
     """Benchmarks: ratios against a baseline measured in the same process."""
     from comparisons.tooling.bench import run_benchmarks

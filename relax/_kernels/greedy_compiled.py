@@ -45,7 +45,7 @@ try:
 except ImportError:  # pragma: no cover - numba is a dependency; the torch path remains
     numba = None
 
-__all__ = ["DTYPES", "available", "greedy_rows"]
+__all__ = ["DTYPES", "available", "greedy_rows", "singleton_gains"]
 
 DTYPES = (torch.float32, torch.float64)
 
@@ -71,6 +71,17 @@ if numba is not None:
                 term = term * coeffs[q]
             acc = acc + term
         return acc
+
+    @_jit
+    def _singletons(e_start: Any, e_count: Any, e_tgt: Any, coeffs: Any, weights: Any,
+                    unit: bool, zero: Any) -> Any:
+        """Every element's gain at the empty set (``P = 1``), summed as :func:`_gain` sums."""
+        n = e_start.shape[0]
+        miss = np.ones(weights.shape[0], weights.dtype)
+        out = np.empty(n, weights.dtype)
+        for j in range(n):
+            out[j] = _gain(j, e_start, e_count, e_tgt, coeffs, weights, unit, miss, zero)
+        return out
 
     @_jit
     def _above(a: int, b: int, key: Any) -> bool:
@@ -99,7 +110,8 @@ if numba is not None:
 
     @_jit
     def _greedy_kernel(e_start: Any, e_count: Any, e_tgt: Any, coeffs: Any, keep: Any,
-                       weights: Any, unit: bool, penalty: Any, alphas: Any, rekey: bool,
+                       weights: Any, singleton: Any, unit: bool, penalty: Any, alphas: Any,
+                       rekey: bool,
                        stop: bool, groups: Any, capacity: Any, zero: Any, out: Any) -> None:
         rows, n = penalty.shape
         budget = alphas.shape[0]
@@ -121,7 +133,7 @@ if numba is not None:
             for j in range(n):
                 if capacity[groups[j]] <= 0:
                     continue
-                gain[j] = _gain(j, e_start, e_count, e_tgt, coeffs, weights, unit, miss, zero)
+                gain[j] = singleton[j]  # what _gain gives at P = 1, computed once
                 key[j] = a * gain[j] - pen[j]
                 heap[size] = j
                 size += 1
@@ -170,14 +182,25 @@ if numba is not None:
                 version += 1
 
 
+def singleton_gains(tables: tuple[np.ndarray, ...], unit: bool) -> np.ndarray:
+    """Every element's gain at the empty set from ``tables`` (``(e_start, e_count, e_tgt,
+    coeffs, keep, weights)``, see :func:`greedy_rows`), summed as the kernel sums gains:
+    the first step's gains of every row and call, computed once."""
+    if numba is None:
+        raise ValueError("compiled: numba is not installed (the compiled greedy needs it)")
+    e_start, e_count, e_tgt, coeffs, _, weights = tables
+    return _singletons(e_start, e_count, e_tgt, coeffs, weights, unit, weights.dtype.type(0))
+
+
 def greedy_rows(tables: tuple[np.ndarray, ...], unit: bool, penalty: torch.Tensor,
                 alphas: list[float], stop: bool, groups: np.ndarray | None,
                 capacity: np.ndarray | None) -> torch.Tensor:
     """Greedy selections of every row of ``penalty`` (``(..., n)``, float32/64, CPU).
 
-    ``tables``: ``(e_start, e_count, e_tgt, coeffs, keep, weights)``, the by-element CSR
-    table (targets increasing within an element), its coefficients ``c`` and ``1 - c``
-    and the target weights, floating ones in ``penalty``'s dtype. Step ``i`` scores
+    ``tables``: ``(e_start, e_count, e_tgt, coeffs, keep, weights, singleton)``, the
+    by-element CSR table (targets increasing within an element), its coefficients ``c``
+    and ``1 - c``, the target weights and :func:`singleton_gains`, floating ones in
+    ``penalty``'s dtype. Step ``i`` scores
     ``alphas[i] * f(j | S) - penalty_j`` (``len(alphas)`` steps) over the elements whose
     group has room (``groups``, ``capacity``; ``None``: no groups), takes the best if its
     score is positive and otherwise stops (``stop``) or skips the step. Distorted greedy's
@@ -199,8 +222,9 @@ def greedy_rows(tables: tuple[np.ndarray, ...], unit: bool, penalty: torch.Tenso
         groups = np.zeros(n, np.int64)
         capacity = np.full(1, n, np.int64)
     out = np.zeros(flat.shape, np_dtype)
-    e_start, e_count, e_tgt, coeffs, keep, weights = tables
-    _greedy_kernel(e_start, e_count, e_tgt, coeffs, keep, weights, unit, flat, steps, rekey,
+    e_start, e_count, e_tgt, coeffs, keep, weights, singleton = tables
+    _greedy_kernel(e_start, e_count, e_tgt, coeffs, keep, weights, singleton, unit, flat,
+                   steps, rekey,
                    stop, np.ascontiguousarray(groups, np.int64),
                    np.ascontiguousarray(capacity, np.int64), np_dtype.type(0), out)
     return torch.from_numpy(out).reshape(penalty.shape)

@@ -16,10 +16,13 @@ META = torch.device("meta")
 
 
 def test_every_cutoff_names_the_bench_case_that_measures_it() -> None:
+    from comparisons.tooling.bench import BENCHMARKS
+
     rows = describe()
     assert [r["name"] for r in rows] == [f.name for f in dataclasses.fields(Tuning)]
     for row in rows:
-        assert row["case"].startswith(("B2 ", "B5 ")), row
+        benchmark, _, case = row["case"].partition(" ")
+        assert benchmark in BENCHMARKS and case, row
         assert row["rule"] and isinstance(row["value"], int)
 
 

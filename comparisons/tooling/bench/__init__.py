@@ -1,6 +1,6 @@
 """The benchmark suite behind ``diffsub bench`` (also ``python -m comparisons.tooling.bench``).
 
-Six benchmarks, each a declarative :class:`~.definition.Benchmark` in its own module and
+Seven benchmarks, each a declarative :class:`~.definition.Benchmark` in its own module and
 timed as ratios against a baseline measured in the same process:
 
 * **B1** (:mod:`.b1`), the seed's setting: CSG and D-CSG at ``n = 15``, ``k = 5``;
@@ -12,7 +12,10 @@ timed as ratios against a baseline measured in the same process:
 * **B5** (:mod:`.b5`), kernel cut-offs: both kernels of each choice in
   :mod:`relax.tuning`, on either side of its cut-off;
 * **B6** (:mod:`.b6`), the constraint's cost: each solver on a multi-robot instance with
-  and without its partition matroid (groups), the ratio constrained / unconstrained.
+  and without its partition matroid (groups), the ratio constrained / unconstrained;
+* **B7** (:mod:`.b7`), threads: D-CSG's torch path at one intra-op thread and at one per
+  core, on an idle machine and beside a busy process, either side of the thread policy's
+  cut-off (:mod:`relax.threads`).
 
 Protocol (benchopt's lesson), the same for all through :func:`~.definition.run_benchmark`
 and the one timing harness :mod:`.harness`: building the instance and the solver is timed
@@ -44,13 +47,14 @@ from comparisons.tooling.bench.b3 import B3, memory_probe
 from comparisons.tooling.bench.b4 import B4
 from comparisons.tooling.bench.b5 import B5
 from comparisons.tooling.bench.b6 import B6
+from comparisons.tooling.bench.b7 import B7
 from comparisons.tooling.bench.definition import Benchmark, run_benchmark
 from comparisons.tooling.bench.harness import FULL, TINY, Echo, clock
 from comparisons.tooling.bench.render import echo_summary, provenance, render_markdown
 
 __all__ = ["BENCHMARKS", "memory_probe", "render_markdown", "run_benchmarks", "select"]
 
-BENCHMARKS: dict[str, Benchmark] = {b.name: b for b in (B1, B2, B3, B4, B5, B6)}
+BENCHMARKS: dict[str, Benchmark] = {b.name: b for b in (B1, B2, B3, B4, B5, B6, B7)}
 
 
 def select(only: list[str] | None) -> list[str]:
