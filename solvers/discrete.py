@@ -23,15 +23,16 @@ loop ends early once every row has stopped. The gains come from ``f.greedy_state
 coverage functions update only the gains of elements sharing a target with the element
 just added (same selections as re-evaluating ``f.gains(mask)``; scores that tie to within
 the updates' rounding are settled from freshly summed gains, lowest index first), other
-functions re-evaluate. Lazy CSG refreshes stale upper bounds with ``f.gains_at``, which
-coverage functions evaluate locally.
+functions re-evaluate.
 
 Where ``f.plan`` says ``greedy == "compiled"`` (coverage on CPU in float32/64, from
 ``tuning.greedy_compiled_min_elements`` elements), :func:`greedy_select` hands the whole
 loop to ``f.compiled_greedy`` instead: each row's steps in one compiled call with lazy
 evaluations (Minoux 1978), the gains summed as the torch loop settles its near ties, so
-the selections are the torch loop's bit for bit; the torch loop stays the reference
-(``compiled=False``).
+the selections are the torch loop's bit for bit; the torch loop stays the reference.
+The three greedy solvers take the choice as their ``compiled`` option: ``None`` (default)
+follows ``f.plan``, ``True`` requires the compiled greedy (``ValueError`` where it cannot
+run), ``False`` runs the torch loop.
 """
 
 from __future__ import annotations
@@ -48,8 +49,8 @@ from solvers.base import Solver
 from solvers.problem import Problem
 from solvers.registry import register
 
-__all__ = ["CostScaledGreedy", "DistortedGreedy", "ExactEnumeration", "NaiveGreedy",
-           "blocked", "count_feasible_sets", "exact_applies", "greedy_select"]
+__all__ = ["CostScaledGreedy", "DistortedGreedy", "ExactEnumeration", "GreedyOptions",
+           "NaiveGreedy", "blocked", "count_feasible_sets", "exact_applies", "greedy_select"]
 
 MAX_EXACT_N = 25
 # With groups, exact enumerates feasible sets only, and refuses more than this many.
@@ -154,59 +155,43 @@ def _settle_near_ties(state: GreedyState, score: torch.Tensor, best: torch.Tenso
     return best, cand.gather(-1, pos.unsqueeze(-1)).squeeze(-1)
 
 
-def lazy_cost_scaled_greedy(problem: Problem, w: torch.Tensor, refresh: int = 8
-                            ) -> torch.Tensor:
-    """CSG with lazy evaluations (Minoux 1978): stale gains are upper bounds.
+def _check_compiled(value: object) -> None:
+    """The ``compiled`` option: ``True``, ``False`` or ``None``."""
+    if value is not None and not isinstance(value, bool):
+        raise TypeError(f"compiled: expected True, False or None, got {value!r}")
 
-    By submodularity ``f(e|S)`` only shrinks as ``S`` grows, so last step's score bounds
-    this step's. Each step refreshes the top candidates of every row until the top one is
-    fresh; a fresh top is the exact argmax (ties still to the lowest index, because a stale
-    element with an equal bound and a lower index is refreshed first). A refresh is one
-    ``f.gains_at`` call for the ``refresh`` highest bounds of each row (refreshing any
-    element is always valid, and several per round save rounds when many bounds are
-    stale), which coverage functions evaluate locally (those elements' targets only).
+
+@dataclasses.dataclass(frozen=True)
+class GreedyOptions:
+    """Options of ``greedy`` and ``distorted-greedy``.
+
+    compiled: the compiled greedy of coverage functions (``f.compiled_greedy``, lazy
+        evaluations, the torch loop's selections bit for bit). ``None`` (default) runs it
+        where ``f.plan`` says so (coverage on CPU, float32/64), ``True`` requires it
+        (``ValueError`` where it cannot run), ``False`` runs the torch loop.
     """
-    f, budget = problem.f, problem.budget
-    penalty = 2 * problem.lam * w
-    mask = torch.zeros_like(w)
-    bound = f.gains(mask, check=False) - penalty
-    active = torch.ones(w.shape[:-1], dtype=torch.bool, device=w.device)
-    width = max(1, min(refresh, w.shape[-1]))
-    for _ in range(budget):
-        fresh = torch.zeros_like(mask, dtype=torch.bool)
-        # Blocked elements stay blocked (sets and group counts only grow): -inf for good.
-        bound = bound.masked_fill(blocked(problem, mask), -math.inf)
-        while True:
-            best, index = bound.max(-1)
-            idx = index.unsqueeze(-1)
-            stale = active & (best > 0) & ~fresh.gather(-1, idx).squeeze(-1)
-            if not bool(stale.any()):
-                break
-            # The maximum (lowest index among equal bounds: topk may pick another one) and
-            # the next highest bounds; a repeated index just writes the same value twice.
-            cand = idx if width == 1 else torch.cat([idx, bound.topk(width - 1, -1).indices], -1)
-            top = bound.gather(-1, cand)
-            # Selected elements (bound -inf) stay out; rows that are done keep their bounds.
-            update = stale.unsqueeze(-1) & (top > -math.inf)
-            true = f.gains_at(mask, cand, check=False) - penalty.gather(-1, cand)
-            bound = bound.scatter(-1, cand, torch.where(update, true, top))
-            fresh = fresh.scatter(-1, cand, fresh.gather(-1, cand) | update)
-        take = active & (best > 0)
-        mask = mask.scatter(-1, idx, torch.where(take, 1.0, mask.gather(-1, idx).squeeze(-1))
-                            .unsqueeze(-1).to(mask.dtype))
-        active = take
-        if not bool(active.any()):
-            break
-    return mask
+
+    compiled: bool | None = None
+
+    def validate(self) -> None:
+        """``compiled`` must be ``True``, ``False`` or ``None``."""
+        _check_compiled(self.compiled)
 
 
 @register
 class CostScaledGreedy(Solver):
     """Cost-Scaled Greedy: the seed's Algorithm 1 on ``f(e|S) - 2 lam w_e``.
 
-    Returns 0/1 masks, no gradient. ``lazy=True`` uses lazy evaluations, same output.
-    ``incremental=False`` re-evaluates every gain at every step instead of updating the
-    ones that change (coverage functions; the reference path for benchmarks and tests).
+    Returns 0/1 masks, no gradient.
+
+    Options:
+        incremental: update only the gains that change after each pick (coverage
+            functions); ``False`` re-evaluates every gain at every step (the reference
+            path for benchmarks and tests; it runs the torch loop).
+        compiled: the compiled greedy of coverage functions (lazy evaluations, Minoux
+            1978; the same selections). ``None`` (default) where ``f.plan`` says so,
+            ``True`` requires it (``ValueError`` where it cannot run, or with
+            ``incremental=False``), ``False`` the torch loop.
     """
 
     name = "csg"
@@ -215,18 +200,23 @@ class CostScaledGreedy(Solver):
 
     @dataclasses.dataclass(frozen=True)
     class Options:
-        lazy: bool = False
         incremental: bool = True
+        compiled: bool | None = None
 
         def validate(self) -> None:
-            """No value constraints."""
+            """``compiled`` must be ``True``, ``False`` or ``None``, and ``True`` only
+            with ``incremental``."""
+            _check_compiled(self.compiled)
+            if self.compiled and not self.incremental:
+                raise ValueError("compiled: True requires the compiled greedy, which "
+                                 "incremental=False rules out (it runs the torch loop "
+                                 "re-evaluating every gain)")
 
     @torch.no_grad()
     def _solve(self, w: torch.Tensor) -> torch.Tensor:
-        if self.options.lazy:
-            return lazy_cost_scaled_greedy(self.problem, w)
         return greedy_select(self.problem, w, cost_scale=2.0,
-                             incremental=self.options.incremental)
+                             incremental=self.options.incremental,
+                             compiled=self.options.compiled)
 
 
 @register
@@ -235,29 +225,35 @@ class NaiveGreedy(Solver):
 
     With groups and ``lam = 0`` it is the classic greedy on a matroid (the partition
     matroid truncated to rank ``k`` is one), so ``f(S) >= f(OPT) / 2`` for monotone ``f``
-    (Fisher, Nemhauser, Wolsey 1978).
+    (Fisher, Nemhauser, Wolsey 1978). Option ``compiled``: see :class:`GreedyOptions`.
     """
 
     name = "greedy"
     description = "naive greedy on f(e|S) - lam*w_e, no guarantee (Nemhauser et al. 1978)"
     supports_groups = True
+    Options = GreedyOptions
 
     @torch.no_grad()
     def _solve(self, w: torch.Tensor) -> torch.Tensor:
-        return greedy_select(self.problem, w, cost_scale=1.0)
+        return greedy_select(self.problem, w, cost_scale=1.0, compiled=self.options.compiled)
 
 
 @register
 class DistortedGreedy(Solver):
-    """Distorted greedy: ``(1 - 1/k)^(k-i-1) f(e|S) - lam w_e`` at step ``i``."""
+    """Distorted greedy: ``(1 - 1/k)^(k-i-1) f(e|S) - lam w_e`` at step ``i``.
+
+    Option ``compiled``: see :class:`GreedyOptions`.
+    """
 
     name = "distorted-greedy"
     description = "distorted greedy, f - c >= (1-1/e) f(OPT) - c(OPT) (Harshaw et al. 2019)"
     supports_groups = True
+    Options = GreedyOptions
 
     @torch.no_grad()
     def _solve(self, w: torch.Tensor) -> torch.Tensor:
-        return greedy_select(self.problem, w, cost_scale=1.0, distorted=True, stop=False)
+        return greedy_select(self.problem, w, cost_scale=1.0, distorted=True, stop=False,
+                             compiled=self.options.compiled)
 
 
 def count_feasible_sets(problem: Problem, limit: int | None = None) -> int:

@@ -18,13 +18,18 @@ import pytest
 import torch
 
 import relax
+from relax._kernels import greedy_compiled
 from solvers import Problem, make
-from solvers.discrete import count_feasible_sets, greedy_select, lazy_cost_scaled_greedy
+from solvers.discrete import count_feasible_sets
 
 KINDS = ("coverage", "probabilistic", "facility", "tabular")
-GREEDY_VARIANTS = ("csg", "csg-lazy", "greedy", "distorted-greedy")
+# "csg-torch": CSG on the torch loop (compiled=False), the reference path of the compiled
+# greedy that the default runs for coverage functions on CPU.
+GREEDY_VARIANTS = ("csg", "csg-torch", "greedy", "distorted-greedy")
 DISCRETE = ("csg", "greedy", "distorted-greedy", "exact")
 HUGE_LAM = 1e6
+NO_NUMBA = "numba is not importable here, so the compiled greedy cannot run"
+needs_numba = pytest.mark.skipif(not greedy_compiled.available(), reason=NO_NUMBA)
 
 
 # ----------------------------------------------------------------------------- references
@@ -64,7 +69,7 @@ def reference_greedy(value, w: np.ndarray, k: int, lam: float, *, cost_scale: fl
 
 
 def reference(name: str, value, w: np.ndarray, k: int, lam: float) -> np.ndarray:
-    if name in ("csg", "csg-lazy"):
+    if name in ("csg", "csg-torch"):
         return reference_greedy(value, w, k, lam, cost_scale=2.0)
     if name == "greedy":
         return reference_greedy(value, w, k, lam, cost_scale=1.0)
@@ -133,8 +138,8 @@ def build_cases(random_instance, random_costs, seed: int, *, per_kind: int, n_ra
 
 
 def solve(name: str, case: Case, dtype=torch.float64) -> np.ndarray:
-    opts = {"lazy": True} if name == "csg-lazy" else {}
-    solver_name = "csg" if name == "csg-lazy" else name
+    opts = {"compiled": False} if name == "csg-torch" else {}
+    solver_name = "csg" if name == "csg-torch" else name
     solver = make(solver_name, Problem(case.inst.f, k=case.k, lam=case.lam), **opts)
     x = solver(torch.from_numpy(case.W).to(dtype))
     assert x.dtype == dtype and x.shape == case.W.shape
@@ -235,7 +240,7 @@ def test_seed_table_example_by_hand():
     # CSG: step 1 scores 16-6, 17-8.4|7.6, 25-2 -> s3; step 2: 12-6 = 6 vs 13-8.4 | 13-7.6
     # -> s1 in both rows (the 2x cost scaling prefers the cheaper s1).
     assert make("csg", problem)(w).tolist() == [[1, 0, 1], [1, 0, 1]]
-    assert make("csg", problem, lazy=True)(w).tolist() == [[1, 0, 1], [1, 0, 1]]
+    assert make("csg", problem, compiled=False)(w).tolist() == [[1, 0, 1], [1, 0, 1]]
     # Greedy: step 2 scores 12-3 = 9 vs 13-4.2 = 8.8 | 13-3.8 = 9.2.
     assert make("greedy", problem)(w).tolist() == [[1, 0, 1], [0, 1, 1]]
     # Distorted, K = 2: step 0 alpha = 1/2: 8-3, 8.5-4.2|3.8, 12.5-1 -> s3; step 1 alpha = 1
@@ -243,14 +248,14 @@ def test_seed_table_example_by_hand():
     assert make("distorted-greedy", problem)(w).tolist() == [[1, 0, 1], [0, 1, 1]]
 
 
-@pytest.mark.parametrize("lazy", [False, True])
-def test_ties_go_to_the_lowest_index(lazy):
+@pytest.mark.parametrize("compiled", [None, False, pytest.param(True, marks=needs_numba)])
+def test_ties_go_to_the_lowest_index(compiled):
     # Four identical elements covering the same two targets, and two identical ones
     # covering a third; zero costs: every choice is a tie.
     f = relax.WeightedCoverage([[0, 1], [0, 1], [2], [0, 1], [2], [0, 1]])
     w = torch.zeros(2, 6, dtype=torch.float64)
     w[1, 0] = 0.25  # element 0 costs more: the first tie-winner is element 1
-    x = make("csg", Problem(f, k=3, lam=1.0), lazy=lazy)(w)
+    x = make("csg", Problem(f, k=3, lam=1.0), compiled=compiled)(w)
     assert x.tolist() == [[1, 0, 1, 0, 0, 0], [0, 1, 1, 0, 0, 0]]
 
 
@@ -349,27 +354,47 @@ def test_exact_refuses_more_than_25_elements():
     make("exact", Problem(relax.WeightedCoverage([[i % 3] for i in range(25)]), k=2))
 
 
-# ------------------------------------------------------------------------------- lazy
-def test_lazy_equals_eager_on_many_instances(random_instance, random_costs):
+# ------------------------------------------------- the torch loop and the compiled greedy
+GREEDY_SOLVERS = ("csg", "greedy", "distorted-greedy")
+DTYPES = (torch.float32, torch.float64)
+
+
+def _plans_compiled(f: relax.SetFunction, W: torch.Tensor) -> bool:
+    return f.plan(tuple(W.shape), W.dtype, W.device).greedy == "compiled"
+
+
+@needs_numba
+def test_torch_loop_equals_compiled_greedy_on_many_instances(random_instance, random_costs):
+    # Coverage functions on CPU in float32/64, where the compiled greedy applies: the torch
+    # loop (compiled=False), the default (compiled=None, planned compiled here) and
+    # compiled=True select the same sets bit for bit, ties and negative costs included.
     rng = np.random.default_rng(99)
     checked = 0
-    for kind in KINDS:
+    for kind in ("coverage", "probabilistic"):
         for j in range(16):
             integer = j % 4 != 0  # mostly exact data: many ties
             n = int(rng.integers(2, 13))
             inst = random_instance(kind, n, int(rng.integers(1, 20)), rng, integer=integer)
             k, lam = draw_config(rng, n, integer)
-            W = torch.from_numpy(random_costs(inst, rng, (8,), negative=j % 3 == 0))
+            W64 = torch.from_numpy(random_costs(inst, rng, (8,), negative=j % 3 == 0))
             problem = Problem(inst.f, k=k, lam=lam)
-            eager = make("csg", problem)(W)
-            lazy = make("csg", problem, lazy=True)(W)
-            assert torch.equal(lazy, eager), (kind, integer, n, k, lam, W.tolist())
-            checked += W.shape[0]
+            for dtype in DTYPES:
+                W = W64.to(dtype)
+                assert _plans_compiled(inst.f, W), (kind, n, dtype)
+                for name in GREEDY_SOLVERS:
+                    torch_loop = make(name, problem, compiled=False)(W)
+                    for compiled in (None, True):
+                        got = make(name, problem, compiled=compiled)(W)
+                        assert torch.equal(got, torch_loop), (name, compiled, kind, integer,
+                                                              n, k, lam, dtype, W.tolist())
+                checked += W.shape[0]
     assert checked >= 500
 
 
-def test_lazy_with_duplicated_elements():
-    # Duplicated elements make the lazy bounds tie with fresh gains all the time.
+@needs_numba
+def test_torch_loop_equals_compiled_greedy_with_duplicated_elements():
+    # Duplicated elements tie with each other at every step (and the compiled greedy's
+    # lazy bounds tie with fresh gains all the time).
     rng = np.random.default_rng(5)
     for _ in range(30):
         base = [sorted(rng.choice(8, size=int(rng.integers(1, 4)), replace=False).tolist())
@@ -377,29 +402,47 @@ def test_lazy_with_duplicated_elements():
         rows = [base[int(i)] for i in rng.integers(0, 4, 10)]
         f = relax.WeightedCoverage(rows, weights=rng.integers(1, 3, 8).astype(float),
                                   num_targets=8)
-        W = torch.from_numpy(rng.integers(0, 2, (6, 10)).astype(float))
+        W64 = torch.from_numpy(rng.integers(0, 2, (6, 10)).astype(float))
         for k in (1, 3, 10):
             problem = Problem(f, k=k, lam=0.5)
-            assert torch.equal(make("csg", problem, lazy=True)(W), make("csg", problem)(W))
+            for dtype in DTYPES:
+                W = W64.to(dtype)
+                assert _plans_compiled(f, W)
+                want = make("csg", problem, compiled=False)(W)
+                assert torch.equal(make("csg", problem)(W), want)
+                assert torch.equal(make("csg", problem, compiled=True)(W), want)
 
 
-@pytest.mark.parametrize("refresh", [1, 3, 8])
-def test_lazy_equals_eager_with_batched_refreshes(refresh, random_instance, random_costs):
-    rng = np.random.default_rng(26)
-    for j in range(30):
-        kind = ("coverage", "probabilistic", "facility")[j % 3]
-        integer = j % 2 == 0
-        n = int(rng.integers(2, 40))
-        inst = random_instance(kind, n, int(rng.integers(1, 30)), rng, integer=integer)
-        problem = Problem(inst.f, k=int(rng.integers(1, n + 1)), lam=float(rng.choice([0.0, 1.0])))
-        W = torch.from_numpy(random_costs(inst, rng, (4,), negative=j % 3 == 0))
-        lazy = lazy_cost_scaled_greedy(problem, W, refresh=refresh)
-        eager = greedy_select(problem, W, 2.0, incremental=False)
-        assert torch.equal(lazy, eager), (kind, integer, n, W.tolist())
+@pytest.mark.parametrize("name", GREEDY_SOLVERS)
+def test_compiled_option_is_checked(name):
+    # compiled=True where the compiled greedy cannot run (facility location has none) is
+    # refused when called; a value other than True, False or None when built.
+    f = relax.FacilityLocation(np.ones((3, 4)))
+    problem = Problem(f, k=2, lam=0.5)
+    w = torch.zeros(2, 3, dtype=torch.float64)
+    solver = make(name, problem, compiled=True)
+    with pytest.raises(ValueError, match="compiled"):
+        solver(w)
+    # None and False run the torch loop there
+    assert torch.equal(make(name, problem)(w), make(name, problem, compiled=False)(w))
+    for bad in ("yes", 1, 0.0):
+        with pytest.raises(TypeError, match="compiled"):
+            make(name, problem, compiled=bad)
+    # the removed lazy option is an unknown option, named in the error
+    with pytest.raises(TypeError, match=r"unknown option\(s\) lazy"):
+        make(name, problem, **{"lazy": True})
+
+
+def test_csg_compiled_true_needs_incremental():
+    # incremental=False runs the torch loop: requiring the compiled greedy contradicts it.
+    f = relax.WeightedCoverage([[0], [1], [0, 1]])
+    with pytest.raises(ValueError, match="compiled"):
+        make("csg", Problem(f, k=2, lam=1.0), compiled=True, incremental=False)
+    make("csg", Problem(f, k=2, lam=1.0), compiled=False, incremental=False)
 
 
 # ------------------------------------------------------------- batching, dtype, device
-SOLVER_VARIANTS = [("csg", {}), ("csg", {"lazy": True}), ("greedy", {}),
+SOLVER_VARIANTS = [("csg", {}), ("csg", {"compiled": False}), ("greedy", {}),
                    ("distorted-greedy", {}), ("exact", {})]
 
 
@@ -525,7 +568,7 @@ def reference_grouped(value, w: np.ndarray, k: int | None, lam: float, ids: np.n
 
 
 def reference_grouped_by_name(name: str, value, w, k, lam, ids, caps) -> np.ndarray:
-    if name in ("csg", "csg-lazy", "csg-plain"):
+    if name in ("csg", "csg-torch", "csg-plain"):
         return reference_grouped(value, w, k, lam, ids, caps, cost_scale=2.0)
     if name == "greedy":
         return reference_grouped(value, w, k, lam, ids, caps, cost_scale=1.0)
@@ -597,8 +640,8 @@ def grouped_suite(random_instance, random_costs) -> list[GroupedCase]:
 
 
 def solve_grouped(name: str, case: GroupedCase, dtype=torch.float64, **opts) -> np.ndarray:
-    solver_name = {"csg-lazy": "csg", "csg-plain": "csg"}.get(name, name)
-    opts = {"csg-lazy": {"lazy": True}, "csg-plain": {"incremental": False}}.get(name, opts)
+    solver_name = {"csg-torch": "csg", "csg-plain": "csg"}.get(name, name)
+    opts = {"csg-torch": {"compiled": False}, "csg-plain": {"incremental": False}}.get(name, opts)
     x = make(solver_name, case.problem(), **opts)(torch.from_numpy(case.W).to(dtype))
     assert x.dtype == dtype and x.shape == case.W.shape
     return x.to(torch.float64).numpy()
@@ -814,7 +857,7 @@ def test_grouped_full_rows_have_no_candidates():
     W = torch.tensor([[-5.0, -4.0, 1.0, 1.0], [1.0, 1.0, -3.0, -6.0]], dtype=torch.float64)
     for name in ("csg", "greedy", "distorted-greedy", "exact"):
         assert make(name, problem)(W).tolist() == [[1, 0, 0, 0], [0, 0, 0, 1]], name
-    assert make("csg", problem, lazy=True)(W).tolist() == [[1, 0, 0, 0], [0, 0, 0, 1]]
+    assert make("csg", problem, compiled=False)(W).tolist() == [[1, 0, 0, 0], [0, 0, 0, 1]]
 
 
 @pytest.mark.parametrize("name", DISCRETE)
@@ -842,10 +885,8 @@ def _compiled_everywhere(f: relax.SetFunction) -> relax.SetFunction:
 
 @pytest.mark.parametrize("name", ("csg", "greedy", "distorted-greedy"))
 def test_compiled_greedy_matches_reference(name, suite, grouped_suite):
-    from relax._kernels import greedy_compiled
-
     if not greedy_compiled.available():
-        pytest.skip("numba is not importable here, so the compiled greedy cannot run")
+        pytest.skip(NO_NUMBA)
     failures, checked = [], 0
     for case in [c for c in (*suite, *grouped_suite)
                  if c.inst.kind in ("coverage", "probabilistic")]:

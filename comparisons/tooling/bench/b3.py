@@ -52,7 +52,6 @@ LAM = 1.0
 CASES = {
     "csg": Case(solver_case("csg")),
     "csg full re-evaluation": Case(solver_case("csg", incremental=False)),
-    "csg lazy": Case(solver_case("csg", lazy=True)),
     "dcsg forward": Case(solver_case("dcsg", seed=0)),
     "dcsg forward + backward": Case(solver_case("dcsg", backward=True, seed=0)),
     "dcsg torch path forward + backward": Case(solver_case("dcsg", backward=True, seed=0,

@@ -272,10 +272,11 @@ def test_solvers_run_the_compiled_greedy_where_planned():
     problem = Problem(f, k=20, lam=1.0)
     for name, (scale, distorted, stop) in VARIANTS.items():
         got = make(name, problem)(W)
-        assert torch.equal(got, greedy_select(problem, W, scale, distorted, stop,
-                                              compiled=False))
-    # lazy CSG keeps its own (torch) lazy loop, with the same selections
-    assert torch.equal(make("csg", problem, lazy=True)(W), make("csg", problem)(W))
+        want = greedy_select(problem, W, scale, distorted, stop, compiled=False)
+        assert torch.equal(got, want)
+        # the solvers' compiled option: True the same compiled greedy, False the torch loop
+        assert torch.equal(make(name, problem, compiled=True)(W), want)
+        assert torch.equal(make(name, problem, compiled=False)(W), want)
 
 
 def test_compiled_true_refuses_what_it_cannot_run():
