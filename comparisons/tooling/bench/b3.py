@@ -264,9 +264,10 @@ TARGETS = (
 )
 
 NOTES = (
-    "csg updates only the gains of elements sharing a target with the chosen one "
-    "(incremental); 'csg full re-evaluation' evaluates every gain at every step, as "
-    "each D-CSG step must (its relaxed point moves in every coordinate).",
+    "csg is the default solver: on CPU the compiled lazy greedy (f.compiled_greedy; "
+    "stale gains bound fresh ones); 'csg full re-evaluation' evaluates "
+    "every gain at every step (the torch loop, incremental=False), as each D-CSG step "
+    "must (its relaxed point moves in every coordinate).",
     "Peak memory: a fresh subprocess per case, which builds the instance, resets the "
     "kernel's peak-RSS mark (Linux clear_refs) and runs the case once; peak_rss_mib "
     "is the whole process's peak during the case (Python, torch, the instance "
@@ -293,7 +294,7 @@ NOTES = (
     "affine_fit: the line through both sizes, fixed seconds per solve plus "
     "nanoseconds per incidence (a large fixed part makes the exponent sub-linear).",
     "probabilistic_rows: the same incidences as probabilistic coverage (detection "
-    "probabilities U(0.2, 0.9)), CSG (incremental) and D-CSG forward + backward, "
+    "probabilities U(0.2, 0.9)), CSG (the default, compiled) and D-CSG forward + backward, "
     "timed the same way; no target is set on them.",
     "SpMV units: each time divided by the median time of one scipy CSR product A @ v over "
     "the same instance's incidence (float32, random v; the mean of 10 products per round) "

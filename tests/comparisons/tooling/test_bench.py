@@ -36,8 +36,10 @@ ROW_KEYS = {
     "B6": {"solver", "timed", "rows_timed", "n", "robots", "routes_per_robot",
            "unconstrained_ms_per_instance", "constrained_ms_per_instance",
            "constrained_over_unconstrained", "supports_groups"},
+    "B7": {"n", "nnz", "rows", "entries", "planned", "planned_busy_over_idle",
+           "other_busy_over_idle", "other_over_planned_idle"},
 }
-ALL = ["B1", "B2", "B3", "B4", "B5", "B6"]
+ALL = ["B1", "B2", "B3", "B4", "B5", "B6", "B7"]
 
 
 def check_report(report: dict, names: list[str]) -> None:
@@ -50,7 +52,8 @@ def check_report(report: dict, names: list[str]) -> None:
     for name, result in report["benchmarks"].items():
         assert result["title"].startswith(name + ": ")
         if "skipped" in result:
-            assert name == "B4" and "apricot" in result["skipped"]
+            expected = {"B4": "apricot", "B7": "POSIX"}  # the peer, or signals and cores
+            assert expected.get(name, "not skippable") in result["skipped"], name
             continue
         assert result["rows"], name
         for row in result["rows"]:
@@ -108,6 +111,8 @@ def check_report(report: dict, names: list[str]) -> None:
         check_b3_spmv(b3)
     if "B6" in names:
         check_b6(report["benchmarks"]["B6"])
+    if "B7" in names and "skipped" not in report["benchmarks"]["B7"]:
+        check_b7(report["benchmarks"]["B7"])
     if "B4" in names and "skipped" not in report["benchmarks"]["B4"]:
         for r in report["benchmarks"]["B4"]["rows"]:
             assert r["identical_naive"], "greedy and apricot's naive greedy differ"
@@ -170,6 +175,25 @@ def check_b4_submodlib(b4: dict) -> None:
     texts = [t["target"] for t in b4["targets"]]
     assert sum("issue 21" in t for t in texts) == 4
     assert any("identical selections to submodlib" in t for t in texts)
+
+
+def check_b7(b7: dict) -> None:
+    """Each point: four cases, the plan read from relax.threads, the ratios theirs."""
+    from relax.threads import threads_for
+
+    for r in b7["rows"]:
+        assert r["entries"] == r["rows"] * (r["n"] + r["nnz"])
+        assert r["planned"] == ("1 thread" if threads_for(r["entries"]) == 1
+                                else "all threads")
+        times = {(c, d): r[f"{c} {d} (s)"] for c in ("1 thread", "all threads")
+                 for d in ("idle", "busy")}
+        assert all(t > 0 for t in times.values())
+        other = "all threads" if r["planned"] == "1 thread" else "1 thread"
+        assert r["planned_busy_over_idle"] == pytest.approx(
+            times[(r["planned"], "busy")] / times[(r["planned"], "idle")])
+        assert r["other_over_planned_idle"] == pytest.approx(
+            times[(other, "idle")] / times[(r["planned"], "idle")])
+    assert b7["settings"]["all threads"] == os.cpu_count()
 
 
 def check_b6(b6: dict) -> None:
@@ -491,8 +515,7 @@ def test_the_bench_reads_public_apis_only() -> None:
     # solvers.dcsg._forward, relax._kernels ...) and no patching of apricot.
     folder = Path(bench.__file__).parent
     sources = sorted(folder.glob("*.py"))
-    assert {p.name for p in sources} >= {"b1.py", "b2.py", "b3.py", "b4.py", "b5.py", "b6.py",
-                                         "harness.py"}
+    assert {p.name for p in sources} >= {f"b{i}.py" for i in range(1, 8)} | {"harness.py"}
     for path in sources:
         text = path.read_text()
         assert "_kernels" not in text, path.name
