@@ -121,9 +121,11 @@ if numba is not None:
         stamp = np.empty(n, np.int64)
         heap = np.empty(n, np.int64)
         taken = np.empty(capacity.shape[0], np.int64)
+        chosen = np.empty(max(budget, 1), np.int64)  # this row's picks, to undo P after it
+        miss[:] = 1
         for r in range(rows):
             pen = penalty[r]
-            miss[:] = 1
+            picked = 0
             taken[:] = 0
             stamp[:] = 0
             size = 0
@@ -168,6 +170,8 @@ if numba is not None:
                         break
                     continue
                 out[r, j] = 1
+                chosen[picked] = j
+                picked += 1
                 taken[groups[j]] += 1
                 size -= 1
                 heap[0] = heap[size]
@@ -180,6 +184,11 @@ if numba is not None:
                     else:
                         miss[u] = miss[u] * keep[q]
                 version += 1
+            # P back to 1 on the picks' targets only (the next row starts from the empty set)
+            for c in range(picked):
+                begin = e_start[chosen[c]]
+                for q in range(begin, begin + e_count[chosen[c]]):
+                    miss[e_tgt[q]] = 1
 
 
 def singleton_gains(tables: tuple[np.ndarray, ...], unit: bool) -> np.ndarray:
