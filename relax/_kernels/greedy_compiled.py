@@ -59,14 +59,15 @@ if numba is not None:
     _jit = numba.njit(cache=True, nogil=True)
 
     @_jit
-    def _gain(j: int, e_start: Any, e_count: Any, e_tgt: Any, coeffs: Any, weights: Any,
-              unit: bool, miss: Any, zero: Any) -> Any:
-        """Element ``j``'s terms ``a_u c_ju P_u`` summed left to right (the canonical sum)."""
+    def _gain(j: int, e_start: Any, e_count: Any, e_tgt: Any, coeffs: Any, weighted: Any,
+              unit: bool, zero: Any) -> Any:
+        """Element ``j``'s terms ``a_u c_ju P_u`` summed left to right (the canonical sum);
+        ``weighted[u]`` holds ``a_u P_u`` as rounded in the dtype (one read per entry)."""
         acc = zero
         begin = e_start[j]
         for q in range(begin, begin + e_count[j]):
             u = e_tgt[q]
-            term = weights[u] * miss[u]
+            term = weighted[u]
             if not unit:
                 term = term * coeffs[q]
             acc = acc + term
@@ -77,10 +78,10 @@ if numba is not None:
                     unit: bool, zero: Any) -> Any:
         """Every element's gain at the empty set (``P = 1``), summed as :func:`_gain` sums."""
         n = e_start.shape[0]
-        miss = np.ones(weights.shape[0], weights.dtype)
+        weighted = weights * np.ones(weights.shape[0], weights.dtype)  # a_u P_u at P = 1
         out = np.empty(n, weights.dtype)
         for j in range(n):
-            out[j] = _gain(j, e_start, e_count, e_tgt, coeffs, weights, unit, miss, zero)
+            out[j] = _gain(j, e_start, e_count, e_tgt, coeffs, weighted, unit, zero)
         return out
 
     @_jit
@@ -123,6 +124,7 @@ if numba is not None:
         taken = np.empty(capacity.shape[0], np.int64)
         chosen = np.empty(max(budget, 1), np.int64)  # this row's picks, to undo P after it
         miss[:] = 1
+        weighted = weights * miss  # a_u P_u, rounded as the states round it
         for r in range(rows):
             pen = penalty[r]
             picked = 0
@@ -157,8 +159,7 @@ if numba is not None:
                         continue
                     if stamp[j] == version:
                         break
-                    gain[j] = _gain(j, e_start, e_count, e_tgt, coeffs, weights, unit, miss,
-                                    zero)
+                    gain[j] = _gain(j, e_start, e_count, e_tgt, coeffs, weighted, unit, zero)
                     stamp[j] = version
                     key[j] = a * gain[j] - pen[j]
                     _sift_down(heap, size, 0, key)
@@ -183,12 +184,14 @@ if numba is not None:
                         miss[u] = 0
                     else:
                         miss[u] = miss[u] * keep[q]
+                    weighted[u] = weights[u] * miss[u]
                 version += 1
             # P back to 1 on the picks' targets only (the next row starts from the empty set)
             for c in range(picked):
                 begin = e_start[chosen[c]]
                 for q in range(begin, begin + e_count[chosen[c]]):
                     miss[e_tgt[q]] = 1
+                    weighted[e_tgt[q]] = weights[e_tgt[q]] * miss[e_tgt[q]]
 
 
 def singleton_gains(tables: tuple[np.ndarray, ...], unit: bool) -> np.ndarray:
