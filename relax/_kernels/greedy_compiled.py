@@ -74,6 +74,36 @@ if numba is not None:
         return acc
 
     @_jit
+    def _gain_pair(j: int, c: int, e_start: Any, e_count: Any, e_tgt: Any, coeffs: Any,
+                   weighted: Any, unit: bool, zero: Any) -> Any:
+        """:func:`_gain` of ``j`` and of ``c`` in one loop: each sum keeps its own order
+        (the same values), and the two independent chains of additions overlap."""
+        acc_j = zero
+        acc_c = zero
+        bj, nj = e_start[j], e_count[j]
+        bc, nc = e_start[c], e_count[c]
+        common = min(nj, nc)
+        for i in range(common):
+            tj = weighted[e_tgt[bj + i]]
+            tc = weighted[e_tgt[bc + i]]
+            if not unit:
+                tj = tj * coeffs[bj + i]
+                tc = tc * coeffs[bc + i]
+            acc_j = acc_j + tj
+            acc_c = acc_c + tc
+        for i in range(common, nj):
+            tj = weighted[e_tgt[bj + i]]
+            if not unit:
+                tj = tj * coeffs[bj + i]
+            acc_j = acc_j + tj
+        for i in range(common, nc):
+            tc = weighted[e_tgt[bc + i]]
+            if not unit:
+                tc = tc * coeffs[bc + i]
+            acc_c = acc_c + tc
+        return acc_j, acc_c
+
+    @_jit
     def _singletons(e_start: Any, e_count: Any, e_tgt: Any, coeffs: Any, weights: Any,
                     unit: bool, zero: Any) -> Any:
         """Every element's gain at the empty set (``P = 1``), summed as :func:`_gain` sums."""
@@ -159,7 +189,24 @@ if numba is not None:
                         continue
                     if stamp[j] == version:
                         break
-                    gain[j] = _gain(j, e_start, e_count, e_tgt, coeffs, weighted, unit, zero)
+                    # The top is stale: refresh it and, if stale too, the larger child (the
+                    # likely next top) in one pass. Refreshing any element keeps every key an
+                    # upper bound, so the first fresh top is still the exact argmax.
+                    c = -1
+                    if size > 2:
+                        c = heap[1] if _above(heap[1], heap[2], key) else heap[2]
+                    elif size == 2:
+                        c = heap[1]
+                    if (c >= 0 and stamp[c] != version
+                            and taken[groups[c]] < capacity[groups[c]]):
+                        gain[j], gain[c] = _gain_pair(j, c, e_start, e_count, e_tgt, coeffs,
+                                                      weighted, unit, zero)
+                        stamp[c] = version
+                        key[c] = a * gain[c] - pen[c]
+                        _sift_down(heap, size, 1 if heap[1] == c else 2, key)
+                    else:
+                        gain[j] = _gain(j, e_start, e_count, e_tgt, coeffs, weighted, unit,
+                                        zero)
                     stamp[j] = version
                     key[j] = a * gain[j] - pen[j]
                     _sift_down(heap, size, 0, key)
