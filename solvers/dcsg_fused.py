@@ -303,6 +303,20 @@ if numba is not None:
         return gw
 
     @_jit
+    def _append(buffer: Any, ptr: Any, r: int, values: Any) -> Any:
+        """``values`` written after ``ptr[r]`` (the buffer doubled when full), ``ptr[r + 1]``
+        set to their end; returns the buffer (a new one if it grew)."""
+        a = ptr[r]
+        b = a + values.shape[0]
+        if b > buffer.shape[0]:
+            grown = np.empty(max(b, 2 * buffer.shape[0]), buffer.dtype)
+            grown[:a] = buffer[:a]
+            buffer = grown
+        buffer[a:b] = values
+        ptr[r + 1] = b
+        return buffer
+
+    @_jit
     def _forward_rows_kernel(e_ptr: Any, e_tgt: Any, weights: Any, singleton: Any,
                              penalty: Any, noise: Any, has_noise: bool, tau: float,
                              hard: bool, tiny: float, s: Any, rests: Any, probs: Any,
@@ -321,20 +335,8 @@ if numba is not None:
                 hard, tiny, s[r], rests[r], probs[r], choice[r])
             moved_end[r] = ends
             weighted_miss[r] = miss
-            a, b = moved_ptr[r], moved_ptr[r] + moved.shape[0]
-            if b > moved_all.shape[0]:
-                grown = np.empty(max(b, 2 * moved_all.shape[0]), np.int64)
-                grown[:a] = moved_all[:a]
-                moved_all = grown
-            moved_all[a:b] = moved
-            moved_ptr[r + 1] = b
-            a, b = log_ptr[r], log_ptr[r] + log_value.shape[0]
-            if b > log_all.shape[0]:
-                grown_log = np.empty(max(b, 2 * log_all.shape[0]), s.dtype)
-                grown_log[:a] = log_all[:a]
-                log_all = grown_log
-            log_all[a:b] = log_value
-            log_ptr[r + 1] = b
+            moved_all = _append(moved_all, moved_ptr, r, moved)
+            log_all = _append(log_all, log_ptr, r, log_value)
         return moved_all[:moved_ptr[rows]], moved_ptr, log_all[:log_ptr[rows]], log_ptr
 
     @_jit
