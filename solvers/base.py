@@ -70,6 +70,8 @@ class Solver(nn.Module):
         """Decide for costs ``w`` of shape ``(..., n)``; returns ``(..., n)``."""
         w = self.problem.check_costs(w)
         work = w.float() if torch.finfo(w.dtype).bits < 32 else w
+        if torch.get_num_threads() == 1 or w.device.type != "cpu":  # nothing to plan
+            return self._solve(work).to(w.dtype)
         with single_threaded_below(self.work_per_step(w), w.device, self.problem.f.tuning):
             x = self._solve(work)
         return x.to(w.dtype)
@@ -78,7 +80,7 @@ class Solver(nn.Module):
         """The entries one step of a call on ``w`` touches, rows x ``f.entries``: below
         ``tuning.threads_min_entries`` the call runs with one intra-op thread
         (:mod:`relax.threads`)."""
-        return w[..., 0].numel() * self.problem.f.entries
+        return w.numel() // w.shape[-1] * self.problem.f.entries
 
     def _solve(self, w: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError

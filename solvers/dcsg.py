@@ -471,7 +471,7 @@ class _DCSGFunction(torch.autograd.Function):
             gw = _replayed_backward(ctx.problem, w, ctx.tau, ctx.hard, ctx.noise, grad)
         else:
             f = ctx.problem.f
-            with torch.no_grad(), single_threaded_below(w[..., 0].numel() * f.entries,
+            with torch.no_grad(), single_threaded_below(w.numel() // w.shape[-1] * f.entries,
                                                         w.device, f.tuning):
                 gw = ctx.engine.backward(ctx.problem, w, grad, ctx.tape, ctx.tau, ctx.hard)
         return gw, None, None, None, None, None

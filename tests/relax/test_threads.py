@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from relax import WeightedCoverage
-from relax.threads import single_threaded_below, threads_for
+from relax.threads import TORCH_GRAIN_SIZE, single_threaded_below, threads_for
 from relax.tuning import TUNING
 from solvers import Problem, Solver
 
@@ -23,26 +23,29 @@ def two_threads():
 
 
 def test_threads_for_reads_the_cutoff():
-    tuning = dataclasses.replace(TUNING, threads_min_entries=100)
-    assert threads_for(99, tuning) == 1
-    assert threads_for(100, tuning) is None
+    tuning = dataclasses.replace(TUNING, threads_min_entries=TORCH_GRAIN_SIZE + 100)
+    assert threads_for(TORCH_GRAIN_SIZE - 1, tuning) is None  # torch would not split
+    assert threads_for(TORCH_GRAIN_SIZE, tuning) == 1
+    assert threads_for(TORCH_GRAIN_SIZE + 99, tuning) == 1
+    assert threads_for(TORCH_GRAIN_SIZE + 100, tuning) is None
     assert threads_for(10**9, tuning) is None
 
 
 def test_single_threaded_below_sets_and_restores(two_threads):
-    tuning = dataclasses.replace(TUNING, threads_min_entries=100)
-    with single_threaded_below(10, "cpu", tuning):
+    small = TORCH_GRAIN_SIZE + 10
+    tuning = dataclasses.replace(TUNING, threads_min_entries=small + 1)
+    with single_threaded_below(small, "cpu", tuning):
         assert torch.get_num_threads() == 1
     assert torch.get_num_threads() == 2
-    with single_threaded_below(1000, "cpu", tuning):
+    with single_threaded_below(small + 1, "cpu", tuning):
         assert torch.get_num_threads() == 2
     # another device: the CPU's setting is left alone
-    with single_threaded_below(10, "meta", tuning):
+    with single_threaded_below(small, "meta", tuning):
         assert torch.get_num_threads() == 2
 
 
 def test_single_threaded_below_restores_after_an_error(two_threads):
-    with pytest.raises(RuntimeError, match="boom"), single_threaded_below(1):
+    with pytest.raises(RuntimeError, match="boom"), single_threaded_below(TORCH_GRAIN_SIZE):
         raise RuntimeError("boom")
     assert torch.get_num_threads() == 2
 
@@ -61,10 +64,12 @@ class _Recorder(Solver):
 def test_solver_calls_plan_threads_by_rows_times_entries(two_threads):
     f = WeightedCoverage([[0, 1], [1, 2], [2]])  # n = 3, nnz = 5: entries 8
     assert f.entries == 3 + 5
-    f.tuning = dataclasses.replace(f.tuning, threads_min_entries=8 * 4)
+    rows = TORCH_GRAIN_SIZE // 8  # rows x 8 = the grain size
+    f.tuning = dataclasses.replace(f.tuning, threads_min_entries=8 * (rows + 1))
     solver = _Recorder(Problem(f, k=2, lam=1.0))
     _Recorder.seen = []
-    solver(torch.zeros(3, 3))  # 3 rows x 8 entries < 32: one thread
-    solver(torch.zeros(4, 3))  # 32: the caller's count
-    assert _Recorder.seen == [1, 2]
+    solver(torch.zeros(rows - 1, 3))  # under the grain size: torch splits nothing
+    solver(torch.zeros(rows, 3))  # from the grain size up to the cut-off: one thread
+    solver(torch.zeros(rows + 1, 3))  # the cut-off: the caller's count
+    assert _Recorder.seen == [2, 1, 2]
     assert torch.get_num_threads() == 2
