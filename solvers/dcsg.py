@@ -51,6 +51,7 @@ Jang, Gu, Poole, "Categorical reparameterization with Gumbel-softmax", ICLR 2017
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -485,18 +486,31 @@ def fused_planned(f: Any, rows: int, steps: int) -> bool:
     return fused <= torch_path
 
 
+# The cost model: per engine, (relax.tuning field, its multiplier from rows, steps, n and
+# nnz). engine_costs sums them; bench B5 fits the fields to its times with the same terms.
+COST_TERMS: dict[str, tuple[tuple[str, Callable[[int, int, int, int], int]], ...]] = {
+    "fused": (("fused_call_ps", lambda r, k, n, z: 1),
+              ("fused_row_step_ps", lambda r, k, n, z: r * k),
+              ("fused_element_step_ps", lambda r, k, n, z: r * k * n),
+              ("fused_incidence_step_ps", lambda r, k, n, z: r * k * z)),
+    "torch": (("torch_step_ps", lambda r, k, n, z: k),
+              ("torch_shared_incidence_step_ps", lambda r, k, n, z: k * z),
+              ("torch_element_step_ps", lambda r, k, n, z: r * k * n),
+              ("torch_incidence_step_ps", lambda r, k, n, z: r * k * z)),
+}
+
+
 def engine_costs(f: Any, rows: int, steps: int) -> tuple[float, float]:
     """The modelled times (picoseconds) of the compiled kernels and the torch path on a
     batch of ``rows`` rows: the kernels run row by row at a cost per step that grows with
     ``n`` (each step's softmax), the torch path shares a cost per step over the
-    incidences among its rows (:mod:`relax.tuning`, the ``fused_*`` and ``torch_*``
-    fields; bench case B5 fused-rows)."""
-    t, n, nnz = f.tuning, f.n, getattr(f, "nnz", 0)
-    fused = t.fused_call_ps + rows * steps * (
-        t.fused_row_step_ps + t.fused_element_step_ps * n + t.fused_incidence_step_ps * nnz)
-    torch_path = steps * (t.torch_step_ps + t.torch_shared_incidence_step_ps * nnz + rows * (
-        t.torch_element_step_ps * n + t.torch_incidence_step_ps * nnz))
-    return float(fused), float(torch_path)
+    incidences among its rows (:data:`COST_TERMS`, the ``fused_*`` and ``torch_*`` fields
+    of :mod:`relax.tuning`; bench case B5 fused-rows)."""
+    n, nnz = f.n, f.entries - f.n
+    fused, torch_path = (
+        float(sum(getattr(f.tuning, name) * term(rows, steps, n, nnz)
+                  for name, term in COST_TERMS[engine])) for engine in ("fused", "torch"))
+    return fused, torch_path
 
 
 def fused_obstacle(problem: Problem, w: torch.Tensor) -> str | None:

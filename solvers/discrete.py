@@ -155,12 +155,6 @@ def _settle_near_ties(state: GreedyState, score: torch.Tensor, best: torch.Tenso
     return best, cand.gather(-1, pos.unsqueeze(-1)).squeeze(-1)
 
 
-def _check_compiled(value: object) -> None:
-    """The ``compiled`` option: ``True``, ``False`` or ``None``."""
-    if value is not None and not isinstance(value, bool):
-        raise TypeError(f"compiled: expected True, False or None, got {value!r}")
-
-
 @dataclasses.dataclass(frozen=True)
 class GreedyOptions:
     """Options of ``greedy`` and ``distorted-greedy``.
@@ -174,8 +168,7 @@ class GreedyOptions:
     compiled: bool | None = None
 
     def validate(self) -> None:
-        """``compiled`` must be ``True``, ``False`` or ``None``."""
-        _check_compiled(self.compiled)
+        """No value constraints (the type, ``bool | None``, is checked on parsing)."""
 
 
 @register
@@ -204,9 +197,7 @@ class CostScaledGreedy(Solver):
         compiled: bool | None = None
 
         def validate(self) -> None:
-            """``compiled`` must be ``True``, ``False`` or ``None``, and ``True`` only
-            with ``incremental``."""
-            _check_compiled(self.compiled)
+            """``compiled=True`` only with ``incremental`` (types are checked on parsing)."""
             if self.compiled and not self.incremental:
                 raise ValueError("compiled: True requires the compiled greedy, which "
                                  "incremental=False rules out (it runs the torch loop "

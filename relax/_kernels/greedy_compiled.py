@@ -108,7 +108,7 @@ if numba is not None:
                     unit: bool, zero: Any) -> Any:
         """Every element's gain at the empty set (``P = 1``), summed as :func:`_gain` sums."""
         n = e_start.shape[0]
-        weighted = weights * np.ones(weights.shape[0], weights.dtype)  # a_u P_u at P = 1
+        weighted = weights.copy()  # a_u P_u at P = 1
         out = np.empty(n, weights.dtype)
         for j in range(n):
             out[j] = _gain(j, e_start, e_count, e_tgt, coeffs, weighted, unit, zero)
@@ -154,7 +154,7 @@ if numba is not None:
         taken = np.empty(capacity.shape[0], np.int64)
         chosen = np.empty(max(budget, 1), np.int64)  # this row's picks, to undo P after it
         miss[:] = 1
-        weighted = weights * miss  # a_u P_u, rounded as the states round it
+        weighted = weights.copy()  # a_u P_u, rounded as the states round it (P = 1 here)
         for r in range(rows):
             pen = penalty[r]
             picked = 0
@@ -238,7 +238,7 @@ if numba is not None:
                 begin = e_start[chosen[c]]
                 for q in range(begin, begin + e_count[chosen[c]]):
                     miss[e_tgt[q]] = 1
-                    weighted[e_tgt[q]] = weights[e_tgt[q]] * miss[e_tgt[q]]
+                    weighted[e_tgt[q]] = weights[e_tgt[q]]
 
 
 def singleton_gains(tables: tuple[np.ndarray, ...], unit: bool) -> np.ndarray:

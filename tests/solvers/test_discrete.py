@@ -883,10 +883,9 @@ def _compiled_everywhere(f: relax.SetFunction) -> relax.SetFunction:
     return f
 
 
+@needs_numba
 @pytest.mark.parametrize("name", ("csg", "greedy", "distorted-greedy"))
 def test_compiled_greedy_matches_reference(name, suite, grouped_suite):
-    if not greedy_compiled.available():
-        pytest.skip(NO_NUMBA)
     failures, checked = [], 0
     for case in [c for c in (*suite, *grouped_suite)
                  if c.inst.kind in ("coverage", "probabilistic")]:

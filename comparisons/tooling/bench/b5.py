@@ -237,20 +237,6 @@ def _result(sizes: Sizes, measured: dict[str, Any], echo: Any) -> dict[str, Any]
             "cost_fit": _cost_fit(measured["fused-rows"])}
 
 
-# The cost model's terms, per engine: (field, its term's multiplier from (rows, steps,
-# n, nnz)); solvers.dcsg.engine_costs evaluates the same sums.
-_COST_TERMS: dict[str, list[tuple[str, Callable[[int, int, int, int], float]]]] = {
-    "fused": [("fused_call_ps", lambda r, k, n, z: 1.0),
-              ("fused_row_step_ps", lambda r, k, n, z: r * k),
-              ("fused_element_step_ps", lambda r, k, n, z: r * k * n),
-              ("fused_incidence_step_ps", lambda r, k, n, z: r * k * z)],
-    "torch": [("torch_step_ps", lambda r, k, n, z: k),
-              ("torch_shared_incidence_step_ps", lambda r, k, n, z: k * z),
-              ("torch_element_step_ps", lambda r, k, n, z: r * k * n),
-              ("torch_incidence_step_ps", lambda r, k, n, z: r * k * z)],
-}
-
-
 def _cost_fit(measured: list[Any]) -> list[dict[str, Any]]:
     """The D-CSG cost model fitted to this run's fused-rows times: non-negative least
     squares on relative errors (each point's equation divided by its time), per engine;
@@ -258,9 +244,10 @@ def _cost_fit(measured: list[Any]) -> list[dict[str, Any]]:
     from scipy.optimize import nnls
 
     from relax import tuning
+    from solvers.dcsg import COST_TERMS
 
     out = []
-    for kernel, terms in _COST_TERMS.items():
+    for kernel, terms in COST_TERMS.items():
         design, target = [], []
         for m in measured:
             f = m.instance.fields
