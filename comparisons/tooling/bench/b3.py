@@ -45,7 +45,11 @@ from comparisons.tooling.bench.harness import (
     timed_forward_backward,
     weighted_instance,
 )
-from comparisons.tooling.bench.sparse import dcsg_step_changes, sparse_products_alone
+from comparisons.tooling.bench.sparse import (
+    dcsg_entry_passes,
+    dcsg_step_changes,
+    sparse_products_alone,
+)
 from comparisons.tooling.tables import fmt
 
 LAM = 1.0
@@ -193,11 +197,33 @@ def _result(sizes: Sizes, measured: dict[str, list[Measured]], echo: Echo) -> di
                      for case in B3_PROBABILISTIC_CASES]
     flat = [{**m.row(case), **_in_spmv(m, case)} for m in measured["flat gain"]
             for case in FLAT_CASES]
+    floors = [_floor_row(m, "B3") for m in measured["coverage"]] + [
+        _floor_row(m, f"flat gain, costs {m.instance.fields['costs']}")
+        for m in measured["flat gain"]]
     return {"build_seconds": {str(s["n"]): s["build_seconds"] for s in per_size},
             "rows": rows, "sizes": per_size, "scaling_exponent": scaling,
             "affine_fit": affine,
             "dcsg_profile": {"n": per_size[-1]["n"], "case": PROFILED, "top_ops": profile},
-            "probabilistic_rows": probabilistic, "flat_gain_rows": flat}
+            "probabilistic_rows": probabilistic, "flat_gain_rows": flat,
+            "dcsg_floor_rows": floors}
+
+
+FLOORED = "dcsg forward + backward"
+
+
+def _floor_row(m: Measured, instance: str) -> dict[str, Any]:
+    """D-CSG's step-structure floor on one instance (:func:`.sparse.dcsg_entry_passes`)
+    beside the measured time of the default solver, forward + backward, in SpMV units."""
+    setting: Setting = m.instance.value
+    passes = dcsg_entry_passes(setting.problem, setting.w)
+    spmv = _in_spmv(m, FLOORED)
+    return {"instance": instance, "n": m.instance.fields["n"],
+            "nnz": m.instance.fields["nnz"], **passes, **spmv,
+            "spmv_per_pass": ratio(spmv["spmv_units"], passes["passes"]),
+            "forward_spmv_per_pass": ratio(spmv["forward_spmv_units"],
+                                           passes["forward_passes"]),
+            "backward_spmv_per_pass": ratio(spmv["backward_spmv_units"],
+                                            passes["backward_passes"])}
 
 
 def _settings(sizes: Sizes, measured: dict[str, list[Measured]]) -> dict[str, Any]:

@@ -150,6 +150,17 @@ def _b3_spmv_tables(result: dict[str, Any]) -> list[tuple[list[str], list[list[A
                          _scaled(r["backward_seconds"], 1e3), r["spmv_units"],
                          r["forward_spmv_units"], r["backward_spmv_units"], r["ratio_to_csg"]]
                         for r in flat]))
+    floors = result.get("dcsg_floor_rows")
+    if floors:
+        tables.append((["D-CSG instance", "n", "nnz", "support per step", "reached per step",
+                        "moved per step", "forward (passes)", "backward (passes)",
+                        "floor (passes)", "measured (SpMV)", "SpMV per pass",
+                        "forward SpMV per pass", "backward SpMV per pass"],
+                       [[r["instance"], r["n"], r["nnz"], r["support_mean"], r["reach_mean"],
+                         r["moved_mean"], r["forward_passes"], r["backward_passes"],
+                         r["passes"], r["spmv_units"], r["spmv_per_pass"],
+                         r["forward_spmv_per_pass"], r["backward_spmv_per_pass"]]
+                        for r in floors]))
     return tables
 
 

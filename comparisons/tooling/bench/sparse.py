@@ -118,6 +118,49 @@ def dcsg_step_changes(problem: Any, w: torch.Tensor) -> dict[str, float]:
             "full_gains_product_seconds": full}
 
 
+def dcsg_entry_passes(problem: Any, w: torch.Tensor) -> dict[str, float]:
+    """The incidences an exact kernel with D-CSG's step structure must touch, in passes
+    over the incidence (entries / nnz), summed over the ``k`` steps of one eval-mode call.
+
+    Per step ``t``, with ``|T_j|`` element ``j``'s incidences: the forward evaluates the
+    gain of every coordinate in the softmax support ``S_t`` (its probability depends on
+    it) and updates the targets of every coordinate ``M_t`` whose factor ``1 - s_j``
+    moves; the backward spreads ``dz`` over the targets of ``S_t``, reads the
+    vector-Jacobian product over the coordinates ``V_t`` whose cotangent is read again
+    (those in the support of an earlier step) and restores the targets of ``M_t``:
+
+        forward  = sum_t (|T(S_t)| + |T(M_t)|) / nnz,
+        backward = sum_t (|T(S_t)| + |T(V_t)| + |T(M_t)|) / nnz.
+
+    A pass reads each of its entries' target indices at least once, as one SpMV over the
+    same incidence does, so these bound what per-step exact kernels can reach."""
+    from solvers import make
+
+    path = make("dcsg", problem, seed=0).eval().trajectory(w)
+    lengths = torch.from_numpy(np.diff(sp.csr_array(problem.f.matrix()).indptr)).to(DTYPE)
+    nnz = float(lengths.sum())
+    rests = [torch.rsub(s.reshape(-1), 1) for s in path.iterates]
+    moved = [before != after for before, after in itertools.pairwise(rests)]
+    support = [p.reshape(-1)[:-1] > 0 for p in path.probabilities]
+    seen = torch.zeros_like(support[0])
+    reach = []
+    for step in support:  # V_t: in the support of a step before t
+        reach.append(seen.clone())
+        seen |= step
+
+    def entries(masks: list[torch.Tensor]) -> float:
+        return sum(float(lengths[m].sum()) for m in masks) / nnz if nnz else 0.0
+
+    def mean(masks: list[torch.Tensor]) -> float:
+        return statistics.fmean(float(m.sum()) for m in masks)
+
+    forward = entries(support) + entries(moved)
+    backward = entries(support) + entries(reach) + entries(moved)
+    return {"support_mean": mean(support), "reach_mean": mean(reach),
+            "moved_mean": mean(moved), "forward_passes": forward,
+            "backward_passes": backward, "passes": forward + backward}
+
+
 def _expand_ranges(start: torch.Tensor, count: torch.Tensor
                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """Every position of the ranges ``start[r] .. start[r] + count[r] - 1``, and the

@@ -148,6 +148,13 @@ def check_b3_spmv(b3: dict) -> None:
     texts = [t["target"] for t in b3["targets"]]
     assert sum("<= 100 SpMV on the flat-gain instance" in t for t in texts) == 2
     assert any("<= 20 SpMV on B3's instance" in t for t in texts)
+    floors = b3["dcsg_floor_rows"]
+    assert [r["instance"] for r in floors] == (
+        ["B3"] * len(b3["sizes"]) + [f"flat gain, costs {c}" for c in ("U(0, 20)", "U(0, 0.5)")])
+    for r in floors:
+        assert 0 < r["forward_passes"] < r["backward_passes"]
+        assert r["passes"] == pytest.approx(r["forward_passes"] + r["backward_passes"])
+        assert r["spmv_per_pass"] == pytest.approx(r["spmv_units"] / r["passes"])
 
 
 def check_b4_submodlib(b4: dict) -> None:
@@ -451,6 +458,40 @@ def test_dcsg_step_changes_match_a_plain_loop() -> None:
     assert changes["coordinates_changed_mean"] == pytest.approx(np.mean(moved_counts))
     assert changes["coordinates_changed_max"] == max(moved_counts)
     assert changes["targets_changed_mean_fraction"] == pytest.approx(np.mean(target_shares))
+
+
+def test_dcsg_entry_passes_match_a_plain_loop() -> None:
+    from solvers import Problem
+    from solvers.dcsg import unroll
+
+    f, w, _ = harness.b3_instance(40, 120, 600)
+    w = w.double()
+    problem = Problem(f, k=6, lam=1.0)
+    passes = sparse.dcsg_entry_passes(problem, w)
+    lengths = (f.matrix().toarray() != 0).sum(axis=1)  # |T_j|
+    nnz = lengths.sum()
+    forward = backward = 0.0
+    seen = np.zeros(f.n, dtype=bool)
+    supports, reached = [], []
+    for step in range(problem.budget):
+        with torch.no_grad():
+            s = unroll(Problem(f, k=step, lam=1.0), w, 0.1, False) if step else torch.zeros_like(w)
+            s_next = unroll(Problem(f, k=step + 1, lam=1.0), w, 0.1, False)
+        logits = torch.cat([f.gains(s) - 2 * w * (1 - s), torch.zeros(1, dtype=w.dtype)])
+        support = (torch.softmax(logits / 0.1, -1)[:-1] > 0).numpy()
+        moved = ((1 - s) != (1 - s_next)).numpy()
+        forward += (lengths[support].sum() + lengths[moved].sum()) / nnz
+        backward += (lengths[support].sum() + lengths[seen].sum() + lengths[moved].sum()) / nnz
+        supports.append(support.sum())
+        reached.append(seen.sum())
+        seen |= support
+    assert passes["forward_passes"] == pytest.approx(forward)
+    assert passes["backward_passes"] == pytest.approx(backward)
+    assert passes["passes"] == pytest.approx(forward + backward)
+    assert passes["support_mean"] == pytest.approx(np.mean(supports))
+    assert passes["reach_mean"] == pytest.approx(np.mean(reached))
+    assert 0 < passes["moved_mean"] <= passes["support_mean"]
+    assert passes["backward_passes"] > passes["forward_passes"] > 0
 
 
 def test_b3_rounds_visit_every_size() -> None:
