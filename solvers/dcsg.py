@@ -28,10 +28,9 @@ points ``rho`` is 1 in groups with room and 0 in full ones, whose elements then 
 and do not move, like the stop branch: the noiseless ``tau -> 0`` limit (and ``hard``
 without noise) is CSG on the matroid. ``hard`` moves the one-hot choice times ``rho``.
 The clip's derivative is torch's: 1 on the closed interval ``[0, 1]``, 0 outside (the
-clip at 0 only absorbs rounding). The recorded :func:`unroll` and the torch engine
-support groups (its backward carries the terms through ``rho``); the compiled kernels
-do not, so grouped problems take the torch path (``docs/concepts.md``, "Partition
-matroids").
+clip at 0 only absorbs rounding). The recorded :func:`unroll`, the torch engine and
+the compiled kernels support groups (their backwards carry the terms through ``rho``;
+``docs/concepts.md``, "Partition matroids").
 
 The forward runs without an autograd graph and the backward goes through the ``k``
 steps by hand (one autograd Function over two engines: the batched torch path and, for
@@ -54,6 +53,7 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import torch
 
 from relax.denormals import flush_denormals
@@ -101,7 +101,7 @@ class DifferentiableCSG(Solver):
             in the forward pass, the softmax's gradient in the backward pass.
         seed: an int seed or a ``torch.Generator`` for the noise.
         fused: the compiled kernels of :mod:`solvers.dcsg_fused` (weighted coverage on
-            CPU without groups: only what each step changes is touched). ``None``
+            CPU: only what each step changes is touched). ``None``
             (default) uses them where they apply and their modelled cost is no higher
             than the torch path's (:func:`fused_planned`),
             ``False`` never (the torch path), ``True`` requires them (``ValueError`` where
@@ -442,7 +442,8 @@ class _FusedEngine:
             return torch.zeros_like(w)
         n = w.shape[-1]
         gw = dcsg_fused.fused_backward(problem.f.coverage_layout(), w.reshape(-1, n),
-                                       problem.lam, tau, hard, tapes, grad.reshape(-1, n))
+                                       problem.lam, tau, hard, tapes, grad.reshape(-1, n),
+                                       _partition(problem))
         return gw.reshape(w.shape)
 
 
@@ -515,9 +516,6 @@ def engine_costs(f: Any, rows: int, steps: int) -> tuple[float, float]:
 
 def fused_obstacle(problem: Problem, w: torch.Tensor) -> str | None:
     """Why the compiled kernels cannot run D-CSG on ``w`` (``None``: they can)."""
-    if problem.has_groups:
-        return ("the problem has groups (a partition matroid), which only the torch path "
-                "supports")
     if not dcsg_fused.available():
         return "numba is not installed"
     if not problem.f.has_coverage_layout:
@@ -539,5 +537,14 @@ def _fused_rows(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
         return torch.zeros_like(w), None
     steps = None if noise is None else torch.stack(noise, dim=-2).reshape(-1, k, n + 1)
     s, tape = dcsg_fused.fused_forward(problem.f.coverage_layout(), flat, problem.lam, k,
-                                       tau, hard, steps)
+                                       tau, hard, steps, _partition(problem))
     return s.reshape(w.shape), tape
+
+
+def _partition(problem: Problem) -> dcsg_fused.Partition | None:
+    """The problem's groups as the compiled kernels take them (``None`` without)."""
+    if not problem.has_groups:
+        return None
+    groups, capacity = problem.partition_on("cpu")
+    return dcsg_fused.Partition(groups.numpy().astype(np.int64),
+                                capacity.numpy().astype(np.float64))

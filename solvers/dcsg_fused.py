@@ -25,8 +25,11 @@ working dtype as the torch path keeps them. The stop branch, Gumbel noise, ``har
 (straight-through) and exact ones (``s_i = 1``: leave-one-out products taken explicitly)
 follow :func:`solvers.dcsg._step_in_place` and :func:`solvers.dcsg._backward_block`.
 
-The kernels solve the cardinality constraint only: a problem with groups (a partition
-matroid) is refused by :func:`solvers.dcsg.fused_obstacle` and runs the torch path.
+A partition matroid (:class:`Partition`) scales each step by its groups' room, ``rho_j =
+clip(c_r - sum_{i in r} s_i, 0, 1)``, as :func:`solvers.dcsg._grouped_step_in_place` and
+:func:`solvers.dcsg._grouped_backward_block` do. ``rho >= 0``, so a stale gain still
+bounds the scaled logit; the tape keeps each step's rooms and unscaled gains. Without
+groups ``rho = 1``, which leaves every product exact.
 
 Reference: the seed's D-CSG; M. Minoux, "Accelerated greedy algorithms for maximizing
 submodular set functions", 1978 (the lazy bound).
@@ -48,7 +51,7 @@ try:
 except ImportError:  # pragma: no cover - numba is a dependency; the torch path remains
     numba = None
 
-__all__ = ["FusedTape", "available", "fused_backward", "fused_forward"]
+__all__ = ["FusedTape", "Partition", "available", "fused_backward", "fused_forward"]
 
 DTYPES = (torch.float32, torch.float64)
 
@@ -75,6 +78,26 @@ class FusedTape:
     log_value: np.ndarray  # (L,) working dtype: a P over their entries before each moved them
     log_ptr: np.ndarray  # (R + 1,) int64: each row's start in ``log_value``
     weighted_miss: np.ndarray  # (R, m') working dtype: a P after the last step
+    # With groups (else (R, 0, 0)): each step's room c_r - sum_{i in r} s_i per element,
+    # and the unscaled gain d = gains - 2 lam w (1 - s) on the step's support.
+    rooms: np.ndarray  # (R, k, n) working dtype
+    dvals: np.ndarray  # (R, k, n) working dtype
+
+
+@dataclass(frozen=True)
+class Partition:
+    """A partition matroid as the kernels take it: each element's group id (``(n,)``
+    int64, ``0 .. G-1``) and each group's capacity (``(G,)`` float64)."""
+
+    groups: np.ndarray
+    capacity: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return int(self.capacity.shape[0])
+
+
+_NO_GROUPS = Partition(np.zeros(0, np.int64), np.zeros(0, np.float64))
 
 
 if numba is not None:
@@ -90,10 +113,11 @@ if numba is not None:
         return acc
 
     @_jit
-    def _logit(gain: float, penalty: float, rest: float, noise: Any, has_noise: bool, t: int,
-               j: int, tau: float) -> float:
-        """``(gain - 2 lam w_j (1 - s_j) + G_tj) / tau``."""
-        z = gain - penalty * rest
+    def _logit(gain: float, penalty: float, rest: float, rho: float, noise: Any,
+               has_noise: bool, t: int, j: int, tau: float) -> float:
+        """``(rho_j (gain - 2 lam w_j (1 - s_j)) + G_tj) / tau`` (``rho_j = 1`` without
+        groups: the product is exact, so the logit is bitwise the ungrouped one)."""
+        z = rho * (gain - penalty * rest)
         if has_noise:
             z += noise[t, j]
         return z / tau
@@ -101,10 +125,18 @@ if numba is not None:
     @_jit
     def _forward_kernel(e_ptr: Any, e_tgt: Any, weights: Any, singleton: Any, penalty: Any,
                         noise: Any, has_noise: bool, tau: float, hard: bool, tiny: float,
-                        s: Any, rests: Any, probs: Any, choice: Any) -> Any:
+                        s: Any, rests: Any, probs: Any, choice: Any, grouped: bool,
+                        groups: Any, capacity: Any, rooms: Any, dvals: Any) -> Any:
         n = s.shape[0]
         k = rests.shape[0]
         cut = math.log(tiny)
+        # Groups: rho_j = clip(c_r - sum_{i in r} s_i, 0, 1) scales each logit and move
+        # (1 without groups, which leaves every product exact). rho >= 0, so a bound on
+        # the gain still bounds the logit. Sums and rooms in the working dtype, as torch.
+        rho = np.ones(n, np.float64)
+        group_sum = np.zeros(capacity.shape[0], s.dtype)
+        room_buf = np.empty(1, s.dtype)
+        move_buf = np.empty(1, s.dtype)  # rounds rho (1 - s) to the working dtype
         # a_u P_u (P = 1 at s = 0) in the working dtype, as the torch path keeps P: the
         # gathers' random reads cost by footprint (float32 halves it).
         weighted_miss = weights.astype(s.dtype)
@@ -121,12 +153,21 @@ if numba is not None:
         rest_buf = np.empty(1, s.dtype)  # rounds 1 - s to the working dtype
         pos = 0
         for t in range(k):
+            if grouped:
+                group_sum[:] = 0.0
+                for j in range(n):
+                    group_sum[groups[j]] += s[j]
+                for j in range(n):
+                    room_buf[0] = capacity[groups[j]] - group_sum[groups[j]]
+                    rooms[t, j] = room_buf[0]
+                    rho[j] = min(max(room_buf[0], 0.0), 1.0)
             stop = noise[t, n] / tau if has_noise else 0.0
             best = -np.inf
             top = -1
             for j in range(n):
                 rests[t, j] = 1.0 - s[j]
-                z = _logit(gains[j], penalty[j], rests[t, j], noise, has_noise, t, j, tau)
+                z = _logit(gains[j], penalty[j], rests[t, j], rho[j], noise, has_noise, t, j,
+                           tau)
                 logits[j] = z
                 if z > best:
                     best = z
@@ -136,8 +177,8 @@ if numba is not None:
             high = stop
             if top >= 0:
                 gains[top] = _gain(top, e_ptr, e_tgt, weighted_miss)
-                logits[top] = _logit(gains[top], penalty[top], rests[t, top], noise, has_noise,
-                                     t, top, tau)
+                logits[top] = _logit(gains[top], penalty[top], rests[t, top], rho[top], noise,
+                                     has_noise, t, top, tau)
                 high = max(high, logits[top])
             count = 0
             for j in range(n):
@@ -153,8 +194,8 @@ if numba is not None:
                     continue
                 if j != top:
                     gains[j] = _gain(j, e_ptr, e_tgt, weighted_miss)
-                    logits[j] = _logit(gains[j], penalty[j], rests[t, j], noise, has_noise,
-                                       t, j, tau)
+                    logits[j] = _logit(gains[j], penalty[j], rests[t, j], rho[j], noise,
+                                       has_noise, t, j, tau)
                     high = max(high, logits[j])
                 candidates[kept] = j
                 kept += 1
@@ -177,6 +218,8 @@ if numba is not None:
                 if p < tiny:
                     continue
                 probs[t, j] = p
+                if grouped:  # the unscaled gain, for the backward's derivative in rho
+                    dvals[t, j] = gains[j] - penalty[j] * rests[t, j]
                 # argmax with torch's ties (the lowest index; the stop logit is last)
                 if probs[t, j] > best_p or (probs[t, j] == best_p and choice[t] == n):
                     best_p = probs[t, j]
@@ -193,7 +236,8 @@ if numba is not None:
                 j = candidates[c]
                 old = rests[t, j]
                 q = 1.0 if hard else probs[t, j]
-                s[j] = s[j] + q * old
+                move_buf[0] = rho[j] * old
+                s[j] = s[j] + q * move_buf[0]
                 rest_buf[0] = 1.0 - s[j]
                 new = rest_buf[0]
                 if new == old:
@@ -223,7 +267,8 @@ if numba is not None:
     def _backward_kernel(e_ptr: Any, e_tgt: Any, t_ptr: Any, t_el: Any, weights: Any,
                          penalty: Any, lam2: float, tau: float, hard: bool, rests: Any,
                          probs: Any, choice: Any, moved: Any, moved_end: Any,
-                         log_value: Any, final_miss: Any, grad: Any) -> Any:
+                         log_value: Any, final_miss: Any, grad: Any, grouped: bool,
+                         groups: Any, n_groups: int, rooms: Any, dvals: Any) -> Any:
         k, n = rests.shape
         m = weights.shape[0]
         # a P and dP side by side in the working dtype (miss[u, 0], miss[u, 1]): the
@@ -249,6 +294,11 @@ if numba is not None:
         for t in range(k):
             reach[t + 1] += reach[t]
         support = np.empty(n, np.int64)
+        # Groups (solvers.dcsg._grouped_backward_block): dq = g' rho (1 - s), dd = rho dz
+        # spreads over the targets, g_rho = (dz d + g' q (1 - s)) where 0 <= room <= 1, and
+        # every coordinate's cotangent loses its group's sum of g_rho.
+        rho = np.ones(n, np.float64)
+        room_grad = np.zeros(n_groups, np.float64)
         pos = log_value.shape[0]
         for t in range(k - 1, -1, -1):
             start = moved_end[t - 1] if t > 0 else 0
@@ -257,6 +307,10 @@ if numba is not None:
                 pos -= e_ptr[j + 1] - e_ptr[j]
                 for e in range(e_ptr[j + 1] - e_ptr[j]):
                     miss[e_tgt[e_ptr[j] + e], 0] = log_value[pos + e]
+            if grouped:
+                for c in range(reach[t + 1]):
+                    j = order[c]
+                    rho[j] = min(max(rooms[t, j], 0.0), 1.0)
             count = 0
             dot = 0.0
             for c in range(reach[t + 1]):
@@ -264,11 +318,24 @@ if numba is not None:
                 if probs[t, j] > 0:
                     support[count] = j
                     count += 1
-                    dot += probs[t, j] * (gs[j] * rests[t, j])
+                    if grouped:
+                        dot += probs[t, j] * (gs[j] * rho[j] * rests[t, j])
+                    else:
+                        dot += probs[t, j] * (gs[j] * rests[t, j])
             # dz = p (dq - <p, dq>) / tau with dq = gs (1 - s); dP_u = sum_{j covers u} dz_j
             for c in range(count):
                 j = support[c]
-                dz[j] = probs[t, j] * (gs[j] * rests[t, j] - dot) / tau
+                if grouped:
+                    dz[j] = probs[t, j] * (gs[j] * rho[j] * rests[t, j] - dot) / tau
+                    if 0.0 <= rooms[t, j] <= 1.0:
+                        q_j = (1.0 if choice[t] == j else 0.0) if hard else probs[t, j]
+                        room_grad[groups[j]] += (dz[j] * dvals[t, j]
+                                                 + gs[j] * q_j * rests[t, j])
+                    dz[j] *= rho[j]  # dd: the gains enter the logit scaled by rho
+                else:
+                    dz[j] = probs[t, j] * (gs[j] * rests[t, j] - dot) / tau
+                if dz[j] == 0.0:
+                    continue
                 for q in range(e_ptr[j], e_ptr[j + 1]):
                     miss[e_tgt[q], 1] += dz[j]
             # gs' = gs (1 - q) + vjp_gains(dz) + 2 lam w dz on V_t, with
@@ -293,10 +360,18 @@ if numba is not None:
                                 others *= rests[t, t_el[r]]
                         acc += miss[u, 1] * others
                 q_j = (1.0 if choice[t] == j else 0.0) if hard else probs[t, j]
-                gs[j] = gs[j] - gs[j] * q_j - acc + penalty[j] * dz[j]
+                if grouped:
+                    gs[j] = (gs[j] - gs[j] * q_j * rho[j] - acc + penalty[j] * dz[j]
+                             - room_grad[groups[j]])
+                else:
+                    gs[j] = gs[j] - gs[j] * q_j - acc + penalty[j] * dz[j]
             for c in range(count):
                 j = support[c]
                 gw[j] -= lam2 * dz[j] * rests[t, j]
+                if grouped:
+                    room_grad[groups[j]] = 0.0
+                if dz[j] == 0.0:
+                    continue
                 dz[j] = 0.0
                 for q in range(e_ptr[j], e_ptr[j + 1]):
                     miss[e_tgt[q], 1] = 0.0
@@ -320,7 +395,8 @@ if numba is not None:
     def _forward_rows_kernel(e_ptr: Any, e_tgt: Any, weights: Any, singleton: Any,
                              penalty: Any, noise: Any, has_noise: bool, tau: float,
                              hard: bool, tiny: float, s: Any, rests: Any, probs: Any,
-                             choice: Any, moved_end: Any, weighted_miss: Any) -> Any:
+                             choice: Any, moved_end: Any, weighted_miss: Any, grouped: bool,
+                             groups: Any, capacity: Any, rooms: Any, dvals: Any) -> Any:
         """:func:`_forward_kernel` on every row of a batch, in one call (a call from
         Python costs more than a small row's work); the rows' logs concatenated."""
         rows = s.shape[0]
@@ -332,7 +408,8 @@ if numba is not None:
             row_noise = noise[r] if has_noise else noise[0]
             moved, ends, log_value, miss = _forward_kernel(
                 e_ptr, e_tgt, weights, singleton, penalty[r], row_noise, has_noise, tau,
-                hard, tiny, s[r], rests[r], probs[r], choice[r])
+                hard, tiny, s[r], rests[r], probs[r], choice[r], grouped, groups, capacity,
+                rooms[r], dvals[r])
             moved_end[r] = ends
             weighted_miss[r] = miss
             moved_all = _append(moved_all, moved_ptr, r, moved)
@@ -344,14 +421,16 @@ if numba is not None:
                               penalty: Any, lam2: float, tau: float, hard: bool, rests: Any,
                               probs: Any, choice: Any, moved: Any, moved_ptr: Any,
                               moved_end: Any, log_value: Any, log_ptr: Any, final_miss: Any,
-                              grad: Any) -> Any:
+                              grad: Any, grouped: bool, groups: Any, n_groups: int,
+                              rooms: Any, dvals: Any) -> Any:
         """:func:`_backward_kernel` on every row of a batch, in one call."""
         gw = np.empty(grad.shape, np.float64)
         for r in range(grad.shape[0]):
             gw[r] = _backward_kernel(
                 e_ptr, e_tgt, t_ptr, t_el, weights, penalty[r], lam2, tau, hard, rests[r],
                 probs[r], choice[r], moved[moved_ptr[r]:moved_ptr[r + 1]], moved_end[r],
-                log_value[log_ptr[r]:log_ptr[r + 1]], final_miss[r], grad[r])
+                log_value[log_ptr[r]:log_ptr[r + 1]], final_miss[r], grad[r], grouped, groups,
+                n_groups, rooms[r], dvals[r])
         return gw
 
 
@@ -362,10 +441,13 @@ def _check(w: torch.Tensor) -> None:
 
 
 def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, tau: float,
-                  hard: bool, noise: torch.Tensor | None) -> tuple[torch.Tensor, FusedTape]:
+                  hard: bool, noise: torch.Tensor | None, partition: Partition | None = None
+                  ) -> tuple[torch.Tensor, FusedTape]:
     """D-CSG's ``s_k`` for the rows of ``w`` (shape ``(R, n)``) and their tape.
 
     ``noise``: ``(R, k, n + 1)`` Gumbel noise of the steps' logits, or ``None``.
+    ``partition``: the problem's groups (each step scaled by its group's room, as
+    :func:`solvers.dcsg._grouped_step_in_place`), or ``None``.
     """
     _check(w)
     rows, n = w.shape
@@ -381,23 +463,32 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     noise_np = (np.zeros((1, 0, 0)) if noise is None
                 else noise.detach().to(torch.float64).reshape(rows, k, n + 1).numpy())
     tiny = float(torch.finfo(dtype).tiny)
+    grouped = partition is not None
+    partition = partition or _NO_GROUPS
+    per_step = (rows, k, n) if grouped else (rows, 0, 0)
+    rooms = np.zeros(per_step, np_dtype)
+    dvals = np.zeros(per_step, np_dtype)
     moved, moved_ptr, log_value, log_ptr = _forward_rows_kernel(
         layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, penalty, noise_np,
         noise is not None, float(tau), bool(hard), tiny, s, rests, probs, choice, moved_end,
-        miss)
+        miss, grouped, partition.groups, partition.capacity.astype(np_dtype), rooms, dvals)
     tape = FusedTape(rests, probs, choice, moved, moved_ptr, moved_end, log_value, log_ptr,
-                     miss)
+                     miss, rooms, dvals)
     return torch.from_numpy(s), tape
 
 
 def fused_backward(layout: CoverageLayout, w: torch.Tensor, lam: float, tau: float,
-                   hard: bool, tape: FusedTape, grad: torch.Tensor) -> torch.Tensor:
+                   hard: bool, tape: FusedTape, grad: torch.Tensor,
+                   partition: Partition | None = None) -> torch.Tensor:
     """The gradient with respect to the rows ``w`` (``(R, n)``) given the cotangent
-    ``grad`` of their ``s_k``."""
+    ``grad`` of their ``s_k`` (``partition``: as given to :func:`fused_forward`)."""
+    grouped = partition is not None
+    partition = partition or _NO_GROUPS
     penalty = (2.0 * lam) * w.detach().to(torch.float64).numpy()
     gw = _backward_rows_kernel(
         layout.e_ptr, layout.e_tgt, layout.t_ptr, layout.t_el, layout.weights, penalty,
         2.0 * lam, float(tau), bool(hard), tape.rests, tape.probs, tape.choice,
         tape.moved, tape.moved_ptr, tape.moved_end, tape.log_value, tape.log_ptr,
-        tape.weighted_miss, grad.detach().to(torch.float64).contiguous().numpy())
+        tape.weighted_miss, grad.detach().to(torch.float64).contiguous().numpy(), grouped,
+        partition.groups, partition.size, tape.rooms, tape.dvals)
     return torch.from_numpy(gw).to(w.dtype)

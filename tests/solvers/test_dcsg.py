@@ -489,18 +489,21 @@ def grouped_coverage(rng: np.random.Generator, n: int = 8, m: int = 30, k: int |
 @pytest.mark.parametrize(("hard", "noise"), [(False, False), (False, True), (True, False),
                                              (True, True)])
 def test_grouped_update_equals_the_written_out_reference(hard: bool, noise: bool) -> None:
-    """Solver (torch engine), unroll and trajectory against the per-element loop."""
+    """Solver (torch engine and, for coverage, the compiled kernels), unroll and
+    trajectory against the per-element loop."""
     rng = np.random.default_rng(40)
     for kind in ("coverage", "facility"):
         problem, W = _grouped_problem(rng, kind, n=7, k=4, batch=(2,))
-        solver = make("dcsg", problem, tau=0.3, hard=hard, noise=noise, seed=5)
-        assert solver.plan(W) == "torch"
         steps = make("dcsg", problem, tau=0.3, hard=hard, noise=noise, seed=5)._noise(W)
-        x = solver(W.clone().requires_grad_())
         ref = torch.stack([grouped_reference(problem, W[r], 0.3, hard,
                                              [z[r] for z in steps] if noise else None)
                            for r in range(W.shape[0])])
-        torch.testing.assert_close(x.detach(), ref, rtol=1e-10, atol=1e-12)
+        for fused in ((False, True) if kind == "coverage" else (False,)):
+            solver = make("dcsg", problem, tau=0.3, hard=hard, noise=noise, seed=5,
+                          fused=fused)
+            assert solver.plan(W) == ("fused" if fused else "torch")
+            x = solver(W.clone().requires_grad_())
+            torch.testing.assert_close(x.detach(), ref, rtol=1e-10, atol=1e-12)
         recorded = unroll(problem, W, 0.3, hard, steps if noise else None)
         torch.testing.assert_close(recorded, ref, rtol=1e-10, atol=1e-12)
         path = make("dcsg", problem, tau=0.3, hard=hard, noise=noise, seed=5).train()
@@ -681,16 +684,17 @@ def test_grouped_batches_dtypes_and_trajectory() -> None:
         previous = sums
 
 
-def test_grouped_routing_refuses_the_compiled_kernels() -> None:
-    """Groups take the torch path; fused=True says why; Monte Carlo gains the recorded
-    path, feasible too; never the unconstrained problem."""
+def test_grouped_routing_takes_every_engine() -> None:
+    """Grouped weighted coverage runs the compiled kernels where the plan says so, with
+    the torch path's result; Monte Carlo gains the recorded path, feasible too; never the
+    unconstrained problem."""
     rng = np.random.default_rng(49)
     problem, W = _grouped_problem(rng, "coverage")
-    why = fused_obstacle(problem, W)
-    assert why is not None and "groups" in why
-    assert make("dcsg", problem).plan(W) == "torch"
-    with pytest.raises(ValueError, match=r"fused: .*groups"):
-        make("dcsg", problem, fused=True)(W)
+    assert fused_obstacle(problem, W) is None
+    assert make("dcsg", problem).plan(W) == "fused"
+    torch.testing.assert_close(make("dcsg", problem, noise=False, fused=True)(W),
+                               make("dcsg", problem, noise=False, fused=False)(W),
+                               rtol=1e-12, atol=1e-12)
     free = Problem(problem.f, k=problem.k, lam=problem.lam)
     assert not torch.allclose(make("dcsg", problem, noise=False)(W),
                               make("dcsg", free, noise=False)(W))
@@ -715,4 +719,5 @@ def test_hard_mode_gradients_at_the_clip_kinks() -> None:
     path = make("dcsg", problem, tau=0.5, hard=True, seed=3).train().trajectory(W)
     rooms = torch.stack([problem.room(s) for s in path.iterates[1:-1]])
     assert (rooms == 1).any() and (rooms == 0).any()
-    _check_fused_against_unroll(problem, W, 0.5, True, True, rng)
+    for compiled in (False, True):
+        _check_fused_against_unroll(problem, W, 0.5, True, True, rng, compiled=compiled)

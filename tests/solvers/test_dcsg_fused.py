@@ -1,13 +1,19 @@
 """The compiled D-CSG kernels (solvers.dcsg_fused) against the torch path and the recorded
 unroll: values, gradients, exact ones, noise, hard mode, batches, elements and targets
-without entries, the lazy bound. Which engine a call takes is tested in test_dcsg.py."""
+without entries, the lazy bound, groups (a partition matroid). Which engine a call takes
+is tested in test_dcsg.py."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
-from dcsg_checks import _check_fused_against_unroll, _instance
+from dcsg_checks import (
+    _check_fused_against_unroll,
+    _grouped_problem,
+    _instance,
+    _random_groups,
+)
 
 import relax
 from solvers import Problem, dcsg_fused, make
@@ -163,25 +169,51 @@ def test_lazy_bound_keeps_every_normal_probability(dtype):
     assert skipped > problem.budget * 100  # most coordinates were skipped
 
 
-def test_grouped_problems_never_reach_the_kernels(monkeypatch):
-    # The kernels know no groups: a grouped problem (small batch, weighted coverage on
-    # CPU, which fused=None would send to them without groups) runs the torch path.
-    rng = np.random.default_rng(62)
-    base, W = _instance(rng, 8, 20, 0.35, 4, batch=(2,))
-    grouped = Problem(base.f, k=4, lam=base.lam, groups=[0, 0, 1, 1, 1, 2, 2, 3],
-                      capacity=1)
-    assert make("dcsg", base, noise=False).plan(W) == "fused"
+@pytest.mark.parametrize(("hard", "noise"), [(False, False), (True, False), (False, True),
+                                             (True, True)])
+def test_grouped_kernels_equal_the_recorded_unroll(hard, noise):
+    # Groups of 1-5 elements with capacities 1 or 2 fill up within k steps, so rho falls
+    # below 1 and to 0 (full groups score 0, like the stop branch); tau = 0.05 also puts
+    # rooms exactly at 0 and 1, the clip's kinks.
+    rng = np.random.default_rng(63)
+    for n, k in ((9, 4), (14, 6)):
+        problem, W = _grouped_problem(rng, "coverage", n=n, k=k)
+        for tau in (0.05, 0.7):
+            _check_fused_against_unroll(problem, W, tau, hard, noise, rng, compiled=True)
 
-    def refuse(*args, **kwargs):
-        raise AssertionError("the compiled kernels ran a grouped problem")
 
-    monkeypatch.setattr(dcsg_fused, "fused_forward", refuse)
-    solver = make("dcsg", grouped, tau=0.3, noise=False)
-    assert solver.plan(W) == "torch"
+def test_grouped_kernels_match_the_torch_path_at_scale():
+    # A few hundred elements in groups of up to 5, capacity 1: the lazy bound, the undo
+    # log and the restricted backward engage while rho moves.
+    rng = np.random.default_rng(64)
+    base, W = _instance(rng, 300, 900, 0.02, 12, batch=(2,))
+    groups = _random_groups(rng, 300)
+    problem = Problem(base.f, k=12, lam=base.lam, groups=groups, capacity=1)
+    probe = torch.from_numpy(rng.standard_normal(W.shape))
+    results = []
+    for fused in (True, False):
+        solver = make("dcsg", problem, tau=0.05, noise=True, seed=9, fused=fused)
+        w = W.clone().requires_grad_()
+        x = solver(w)
+        (g,) = torch.autograd.grad((x * probe).sum(), w)
+        results.append((x, g))
+    (x, g), (x_ref, g_ref) = results
+    torch.testing.assert_close(x, x_ref, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(g, g_ref, rtol=1e-7, atol=1e-7 * g_ref.abs().max().item())
+    assert problem.is_feasible(x.detach(), atol=1e-12).all()
+    assert (problem.room(x.detach()) < 0.5).any()  # the constraint binds
+
+
+def test_grouped_kernels_float32_batches_and_feasibility():
+    rng = np.random.default_rng(65)
+    problem, W = _grouped_problem(rng, "coverage", n=12, k=5, batch=(2, 3))
+    solver = make("dcsg", problem, tau=0.3, noise=False, fused=True)
+    x = solver(W)
+    rows = torch.stack([solver(W.reshape(-1, 12)[r]) for r in range(6)]).reshape(W.shape)
+    torch.testing.assert_close(x, rows, rtol=0, atol=0)
+    low = solver(W.float())
+    assert low.dtype == torch.float32 and problem.is_feasible(low).all()
+    torch.testing.assert_close(low.double(), x, rtol=1e-4, atol=1e-4)
     w = W.clone().requires_grad_()
-    x = solver(w)
-    x.sum().backward()
-    assert grouped.is_feasible(x.detach(), atol=1e-12).all()
-    assert (x.detach().sum(-1) > 0.5).all() and torch.isfinite(w.grad).all()
-    with pytest.raises(ValueError, match="groups"):
-        make("dcsg", grouped, fused=True)(W)
+    assert torch.autograd.gradcheck(lambda v: make("dcsg", problem, tau=0.5, noise=False,
+                                                   fused=True)(v), (w[:1, :1],))
