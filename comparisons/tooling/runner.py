@@ -44,6 +44,20 @@ _RECORD_COLUMNS = ("instance_seed", "noise", "decide", "reference", "regret", "s
                    "best_val_value")
 
 
+_WARM: list[bool] = []  # set once this process has compiled the kernels
+
+
+def _warm_up_once() -> None:
+    """Compile (or load) the numba kernels before this process times its first cell:
+    otherwise that cell's first batch pays seconds of compilation in its per-batch times
+    (:mod:`solvers.warmup`)."""
+    if not _WARM:
+        from solvers.warmup import warm_up
+
+        warm_up()
+        _WARM.append(True)
+
+
 def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
     """Run one E3 cell (``{"key", "params", "solver_options"}``) and return its store row.
 
@@ -58,6 +72,7 @@ def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
 
     params = dict(cell["params"])
     torch.set_num_threads(int(params.pop("threads", 1)))
+    _warm_up_once()
     for module in cell.get("imports", ()):  # your solvers and models, in this worker too
         importlib.import_module(module)
     params.pop("experiment", None)
