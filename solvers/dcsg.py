@@ -442,8 +442,7 @@ class _FusedEngine:
             return torch.zeros_like(w)
         n = w.shape[-1]
         gw = dcsg_fused.fused_backward(problem.f.coverage_layout(), w.reshape(-1, n),
-                                       problem.lam, tau, hard, tapes, grad.reshape(-1, n),
-                                       _partition(problem))
+                                       problem.lam, tau, hard, tapes, grad.reshape(-1, n))
         return gw.reshape(w.shape)
 
 
@@ -546,5 +545,4 @@ def _partition(problem: Problem) -> dcsg_fused.Partition | None:
     if not problem.has_groups:
         return None
     groups, capacity = problem.partition_on("cpu")
-    return dcsg_fused.Partition(groups.numpy().astype(np.int64),
-                                capacity.numpy().astype(np.float64))
+    return dcsg_fused.Partition(groups.numpy(), capacity.numpy().astype(np.float64))

@@ -82,6 +82,7 @@ class FusedTape:
     # and the unscaled gain d = gains - 2 lam w (1 - s) on the step's support.
     rooms: np.ndarray  # (R, k, n) working dtype
     dvals: np.ndarray  # (R, k, n) working dtype
+    partition: Partition | None  # the groups the forward ran with (None: without)
 
 
 @dataclass(frozen=True)
@@ -464,26 +465,25 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
                 else noise.detach().to(torch.float64).reshape(rows, k, n + 1).numpy())
     tiny = float(torch.finfo(dtype).tiny)
     grouped = partition is not None
-    partition = partition or _NO_GROUPS
+    given = partition or _NO_GROUPS
     per_step = (rows, k, n) if grouped else (rows, 0, 0)
     rooms = np.zeros(per_step, np_dtype)
     dvals = np.zeros(per_step, np_dtype)
     moved, moved_ptr, log_value, log_ptr = _forward_rows_kernel(
         layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, penalty, noise_np,
         noise is not None, float(tau), bool(hard), tiny, s, rests, probs, choice, moved_end,
-        miss, grouped, partition.groups, partition.capacity.astype(np_dtype), rooms, dvals)
+        miss, grouped, given.groups, given.capacity.astype(np_dtype), rooms, dvals)
     tape = FusedTape(rests, probs, choice, moved, moved_ptr, moved_end, log_value, log_ptr,
-                     miss, rooms, dvals)
+                     miss, rooms, dvals, partition)
     return torch.from_numpy(s), tape
 
 
 def fused_backward(layout: CoverageLayout, w: torch.Tensor, lam: float, tau: float,
-                   hard: bool, tape: FusedTape, grad: torch.Tensor,
-                   partition: Partition | None = None) -> torch.Tensor:
+                   hard: bool, tape: FusedTape, grad: torch.Tensor) -> torch.Tensor:
     """The gradient with respect to the rows ``w`` (``(R, n)``) given the cotangent
-    ``grad`` of their ``s_k`` (``partition``: as given to :func:`fused_forward`)."""
-    grouped = partition is not None
-    partition = partition or _NO_GROUPS
+    ``grad`` of their ``s_k`` (the groups, if any, are the tape's)."""
+    grouped = tape.partition is not None
+    partition = tape.partition or _NO_GROUPS
     penalty = (2.0 * lam) * w.detach().to(torch.float64).numpy()
     gw = _backward_rows_kernel(
         layout.e_ptr, layout.e_tgt, layout.t_ptr, layout.t_el, layout.weights, penalty,

@@ -44,18 +44,14 @@ _RECORD_COLUMNS = ("instance_seed", "noise", "decide", "reference", "regret", "s
                    "best_val_value")
 
 
-_WARM: list[bool] = []  # set once this process has compiled the kernels
-
-
+@functools.cache
 def _warm_up_once() -> None:
     """Compile (or load) the numba kernels before this process times its first cell:
     otherwise that cell's first batch pays seconds of compilation in its per-batch times
-    (:mod:`solvers.warmup`)."""
-    if not _WARM:
-        from solvers.warmup import warm_up
+    (:mod:`solvers.warmup`). Cached: once per process."""
+    from solvers.warmup import warm_up
 
-        warm_up()
-        _WARM.append(True)
+    warm_up()
 
 
 def run_cell(cell: dict[str, Any]) -> dict[str, Any]:

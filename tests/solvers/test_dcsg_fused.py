@@ -37,6 +37,19 @@ def test_fused_kernels_equal_the_recorded_unroll(hard, noise):
         _check_fused_against_unroll(problem, W, tau, hard, noise, rng, compiled=True)
 
 
+def _on_both_engines(problem, W, probe, **options):
+    """``(x, grad)`` of the kernels and of the torch path (noise on, seed 9), the gradient
+    along ``probe``."""
+    results = []
+    for fused in (True, False):
+        solver = make("dcsg", problem, noise=True, seed=9, fused=fused, **options)
+        w = W.clone().requires_grad_()
+        x = solver(w)
+        (g,) = torch.autograd.grad((x * probe).sum(), w)
+        results.append((x, g))
+    return results
+
+
 @pytest.mark.parametrize("hard", [False, True])
 @pytest.mark.parametrize("tau", [0.002, 0.05])
 def test_fused_kernels_match_the_torch_path_at_scale(hard, tau):
@@ -47,14 +60,7 @@ def test_fused_kernels_match_the_torch_path_at_scale(hard, tau):
     rng = np.random.default_rng(51)
     problem, W = _instance(rng, 300, 900, 0.02, 12, batch=(2,))
     probe = torch.from_numpy(rng.standard_normal(W.shape))
-    results = []
-    for fused in (True, False):
-        solver = make("dcsg", problem, tau=tau, hard=hard, noise=True, seed=9, fused=fused)
-        w = W.clone().requires_grad_()
-        x = solver(w)
-        (g,) = torch.autograd.grad((x * probe).sum(), w)
-        results.append((x, g))
-    (x, g), (x_ref, g_ref) = results
+    (x, g), (x_ref, g_ref) = _on_both_engines(problem, W, probe, tau=tau, hard=hard)
     torch.testing.assert_close(x, x_ref, rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(g, g_ref, rtol=1e-7, atol=1e-7 * g_ref.abs().max().item())
     # The same supports: no coordinate with a normal probability is skipped (their
@@ -190,14 +196,7 @@ def test_grouped_kernels_match_the_torch_path_at_scale():
     groups = _random_groups(rng, 300)
     problem = Problem(base.f, k=12, lam=base.lam, groups=groups, capacity=1)
     probe = torch.from_numpy(rng.standard_normal(W.shape))
-    results = []
-    for fused in (True, False):
-        solver = make("dcsg", problem, tau=0.05, noise=True, seed=9, fused=fused)
-        w = W.clone().requires_grad_()
-        x = solver(w)
-        (g,) = torch.autograd.grad((x * probe).sum(), w)
-        results.append((x, g))
-    (x, g), (x_ref, g_ref) = results
+    (x, g), (x_ref, g_ref) = _on_both_engines(problem, W, probe, tau=0.05)
     torch.testing.assert_close(x, x_ref, rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(g, g_ref, rtol=1e-7, atol=1e-7 * g_ref.abs().max().item())
     assert problem.is_feasible(x.detach(), atol=1e-12).all()

@@ -39,7 +39,8 @@ def test_the_runner_warms_up_once_per_process(monkeypatch):
 
     calls = []
     monkeypatch.setattr("solvers.warmup.warm_up", lambda: calls.append(1))
-    monkeypatch.setattr(runner, "_WARM", [])
+    runner._warm_up_once.cache_clear()
     runner._warm_up_once()
     runner._warm_up_once()
+    runner._warm_up_once.cache_clear()  # the real warm-up for later callers
     assert calls == [1]

@@ -92,19 +92,27 @@ def sparse_products_alone(setting: Setting) -> Callable[[], Phases]:
     return run
 
 
+def _step_masks(problem: Any, w: torch.Tensor
+                ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Per step of the timed solver's eval-mode call (``trajectory``, seed 0), the
+    coordinates whose factor ``1 - s_i`` moves and those with a non-zero probability."""
+    from solvers import make
+
+    path = make("dcsg", problem, seed=0).eval().trajectory(w)
+    rests = [torch.rsub(s.reshape(-1), 1) for s in path.iterates]  # 1 - s_0, ..., 1 - s_k
+    moved = [before != after for before, after in itertools.pairwise(rests)]
+    support = [p.reshape(-1)[:-1] > 0 for p in path.probabilities]
+    return moved, support
+
+
 def dcsg_step_changes(problem: Any, w: torch.Tensor) -> dict[str, float]:
     """How much of the instance each D-CSG step touches, averaged over its ``k`` steps:
     the coordinates whose factor ``1 - s_i`` moves (the forward's change) and those with
     a non-zero softmax probability (the support of the backward's cotangent), each with
     the share of targets they cover. An update restricted to them (CSG's incremental
     trick) could skip only the other targets."""
-    from solvers import make
-
-    path = make("dcsg", problem, seed=0).eval().trajectory(w)  # the timed solver's options
+    moved, support = _step_masks(problem, w)
     a = Incidence.of(problem.f)
-    rests = [torch.rsub(s.reshape(-1), 1) for s in path.iterates]  # 1 - s_0, ..., 1 - s_k
-    moved = [before != after for before, after in itertools.pairwise(rests)]
-    support = [p.reshape(-1)[:-1] > 0 for p in path.probabilities]
     changed = statistics.fmean(a.target_share(m) for m in moved)
     restricted, full = restricted_update_seconds(a, f_n=problem.n, share=changed)
     return {"steps": len(moved),
@@ -134,14 +142,9 @@ def dcsg_entry_passes(problem: Any, w: torch.Tensor) -> dict[str, float]:
 
     A pass reads each of its entries' target indices at least once, as one SpMV over the
     same incidence does, so these bound what per-step exact kernels can reach."""
-    from solvers import make
-
-    path = make("dcsg", problem, seed=0).eval().trajectory(w)
+    moved, support = _step_masks(problem, w)
     lengths = torch.from_numpy(np.diff(sp.csr_array(problem.f.matrix()).indptr)).to(DTYPE)
     nnz = float(lengths.sum())
-    rests = [torch.rsub(s.reshape(-1), 1) for s in path.iterates]
-    moved = [before != after for before, after in itertools.pairwise(rests)]
-    support = [p.reshape(-1)[:-1] > 0 for p in path.probabilities]
     seen = torch.zeros_like(support[0])
     reach = []
     for step in support:  # V_t: in the support of a step before t
