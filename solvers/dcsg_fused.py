@@ -126,8 +126,12 @@ if numba is not None:
     @_jit
     def _forward_kernel(e_ptr: Any, e_tgt: Any, weights: Any, singleton: Any, penalty: Any,
                         noise: Any, has_noise: bool, tau: float, hard: bool, tiny: float,
-                        s: Any, rests: Any, probs: Any, choice: Any, grouped: bool,
-                        groups: Any, capacity: Any, rooms: Any, dvals: Any) -> Any:
+                        s: Any, rests: Any, probs: Any, choice: Any, moved_end: Any,
+                        grouped: bool, groups: Any, capacity: Any, rooms: Any, dvals: Any,
+                        moved: Any, count_moved: int, log_value: Any, pos: int) -> Any:
+        """One row's ``k`` steps; its undo log appended to the batch's (``moved`` from
+        ``count_moved``, ``log_value`` from ``pos``, each doubled when full). Returns the
+        buffers (new ones if they grew), their ends and ``a P`` after the last step."""
         n = s.shape[0]
         k = rests.shape[0]
         cut = math.log(tiny)
@@ -147,12 +151,8 @@ if numba is not None:
         expo = np.empty(n, np.float64)
         # The undo log: per step, the coordinates whose factor moved (in order), and for
         # each the values of a P over its entries before it moved them.
-        moved = np.empty(max(16, n), np.int64)
-        moved_end = np.zeros(k, np.int64)
-        log_value = np.empty(max(64, e_tgt.shape[0]), s.dtype)
-        count_moved = 0
+        row_start = count_moved
         rest_buf = np.empty(1, s.dtype)  # rounds 1 - s to the working dtype
-        pos = 0
         for t in range(k):
             if grouped:
                 group_sum[:] = 0.0
@@ -163,15 +163,23 @@ if numba is not None:
                     rooms[t, j] = room_buf[0]
                     rho[j] = min(max(room_buf[0], 0.0), 1.0)
             stop = noise[t, n] / tau if has_noise else 0.0
+            # Three plain loops, not one: the first two vectorize (the argmax's carried
+            # index would keep a fused loop scalar), the same values in the same order.
+            rest_t = rests[t]
+            for j in range(n):
+                rest_t[j] = 1.0 - s[j]
+            if has_noise:
+                for j in range(n):
+                    logits[j] = (rho[j] * (gains[j] - penalty[j] * rest_t[j])
+                                 + noise[t, j]) / tau
+            else:
+                for j in range(n):
+                    logits[j] = rho[j] * (gains[j] - penalty[j] * rest_t[j]) / tau
             best = -np.inf
             top = -1
             for j in range(n):
-                rests[t, j] = 1.0 - s[j]
-                z = _logit(gains[j], penalty[j], rests[t, j], rho[j], noise, has_noise, t, j,
-                           tau)
-                logits[j] = z
-                if z > best:
-                    best = z
+                if logits[j] > best:
+                    best = logits[j]
                     top = j
             # An exact logit bounds the maximum from below; every bound under it by more
             # than -cut has p = 0, and the remaining ones are re-evaluated.
@@ -182,10 +190,9 @@ if numba is not None:
                                      has_noise, t, top, tau)
                 high = max(high, logits[top])
             count = 0
-            for j in range(n):
-                if logits[j] - high >= cut:
-                    candidates[count] = j
-                    count += 1
+            for j in range(n):  # branch-free: most coordinates fail the test
+                candidates[count] = j
+                count += logits[j] - high >= cut
             # Re-evaluate them, the bound checked again against the raised maximum: the
             # skipped ones (p = 0 too) leave the list.
             kept = 0
@@ -245,7 +252,7 @@ if numba is not None:
                     continue
                 ratio = new / old  # old > 0: a factor at 0 cannot move
                 begin = e_ptr[j]
-                width = e_ptr[j + 1] - begin
+                width = np.int64(e_ptr[j + 1] - begin)
                 if pos + width > log_value.shape[0]:
                     grown = np.empty(max(pos + width, 2 * log_value.shape[0]), s.dtype)
                     grown[:pos] = log_value[:pos]
@@ -256,13 +263,14 @@ if numba is not None:
                     moved = grown_moved
                 moved[count_moved] = j
                 count_moved += 1
+                entry = log_value[pos:pos + width]
                 for e in range(width):
-                    u = e_tgt[begin + e]
-                    log_value[pos + e] = weighted_miss[u]
+                    u = e_tgt[begin + np.uint64(e)]
+                    entry[e] = weighted_miss[u]
                     weighted_miss[u] *= ratio
                 pos += width
-            moved_end[t] = count_moved
-        return moved[:count_moved], moved_end, log_value[:pos], weighted_miss
+            moved_end[t] = count_moved - row_start
+        return moved, count_moved, log_value, pos, weighted_miss
 
     @_jit_sums
     def _backward_kernel(e_ptr: Any, e_tgt: Any, t_ptr: Any, t_el: Any, weights: Any,
@@ -305,9 +313,11 @@ if numba is not None:
             start = moved_end[t - 1] if t > 0 else 0
             for c in range(moved_end[t] - 1, start - 1, -1):  # a P as it was at step t
                 j = moved[c]
-                pos -= e_ptr[j + 1] - e_ptr[j]
-                for e in range(e_ptr[j + 1] - e_ptr[j]):
-                    miss[e_tgt[e_ptr[j] + e], 0] = log_value[pos + e]
+                width = np.int64(e_ptr[j + 1] - e_ptr[j])
+                pos -= width
+                entry = log_value[pos:pos + width]
+                for e in range(width):
+                    miss[e_tgt[e_ptr[j] + np.uint64(e)], 0] = entry[e]
             if grouped:
                 for c in range(reach[t + 1]):
                     j = order[c]
@@ -356,7 +366,7 @@ if numba is not None:
                         if miss[u, 1] == 0:
                             continue
                         others = weights[u]
-                        for r in range(t_ptr[u], t_ptr[u + 1]):
+                        for r in range(t_ptr[u], t_ptr[u + np.uint64(1)]):
                             if t_el[r] != j:
                                 others *= rests[t, t_el[r]]
                         acc += miss[u, 1] * others
@@ -379,43 +389,31 @@ if numba is not None:
         return gw
 
     @_jit
-    def _append(buffer: Any, ptr: Any, r: int, values: Any) -> Any:
-        """``values`` written after ``ptr[r]`` (the buffer doubled when full), ``ptr[r + 1]``
-        set to their end; returns the buffer (a new one if it grew)."""
-        a = ptr[r]
-        b = a + values.shape[0]
-        if b > buffer.shape[0]:
-            grown = np.empty(max(b, 2 * buffer.shape[0]), buffer.dtype)
-            grown[:a] = buffer[:a]
-            buffer = grown
-        buffer[a:b] = values
-        ptr[r + 1] = b
-        return buffer
-
-    @_jit
     def _forward_rows_kernel(e_ptr: Any, e_tgt: Any, weights: Any, singleton: Any,
                              penalty: Any, noise: Any, has_noise: bool, tau: float,
                              hard: bool, tiny: float, s: Any, rests: Any, probs: Any,
                              choice: Any, moved_end: Any, weighted_miss: Any, grouped: bool,
                              groups: Any, capacity: Any, rooms: Any, dvals: Any) -> Any:
         """:func:`_forward_kernel` on every row of a batch, in one call (a call from
-        Python costs more than a small row's work); the rows' logs concatenated."""
-        rows = s.shape[0]
+        Python costs more than a small row's work); the rows' logs written one after the
+        other into one buffer, which grows by doubling (no per-row copy)."""
+        rows, n = s.shape
         moved_ptr = np.zeros(rows + 1, np.int64)
         log_ptr = np.zeros(rows + 1, np.int64)
-        moved_all = np.empty(16, np.int64)
-        log_all = np.empty(64, s.dtype)
+        moved = np.empty(max(16, n), np.int64)
+        log_value = np.empty(max(64, e_tgt.shape[0]), s.dtype)
+        count_moved = 0
+        pos = 0
         for r in range(rows):
             row_noise = noise[r] if has_noise else noise[0]
-            moved, ends, log_value, miss = _forward_kernel(
+            moved, count_moved, log_value, pos, miss = _forward_kernel(
                 e_ptr, e_tgt, weights, singleton, penalty[r], row_noise, has_noise, tau,
-                hard, tiny, s[r], rests[r], probs[r], choice[r], grouped, groups, capacity,
-                rooms[r], dvals[r])
-            moved_end[r] = ends
+                hard, tiny, s[r], rests[r], probs[r], choice[r], moved_end[r], grouped,
+                groups, capacity, rooms[r], dvals[r], moved, count_moved, log_value, pos)
             weighted_miss[r] = miss
-            moved_all = _append(moved_all, moved_ptr, r, moved)
-            log_all = _append(log_all, log_ptr, r, log_value)
-        return moved_all[:moved_ptr[rows]], moved_ptr, log_all[:log_ptr[rows]], log_ptr
+            moved_ptr[r + 1] = count_moved
+            log_ptr[r + 1] = pos
+        return moved[:count_moved], moved_ptr, log_value[:pos], log_ptr
 
     @_jit
     def _backward_rows_kernel(e_ptr: Any, e_tgt: Any, t_ptr: Any, t_el: Any, weights: Any,
@@ -433,6 +431,16 @@ if numba is not None:
                 log_value[log_ptr[r]:log_ptr[r + 1]], final_miss[r], grad[r], grouped, groups,
                 n_groups, rooms[r], dvals[r])
         return gw
+
+
+def _unsigned(*indices: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The layout's int64 index arrays viewed as uint64 (no copy; every index is >= 0).
+
+    Why: numba wraps negative indices, so each signed index read from memory costs a
+    compare and a select before its load, in the gathers and scatters that dominate the
+    kernels; unsigned ones skip it (a gather pass over B3's 10^6 entries: 1.42 SpMV
+    signed, 0.68 unsigned)."""
+    return tuple(index.view(np.uint64) for index in indices)
 
 
 def _check(w: torch.Tensor) -> None:
@@ -470,7 +478,7 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     rooms = np.zeros(per_step, np_dtype)
     dvals = np.zeros(per_step, np_dtype)
     moved, moved_ptr, log_value, log_ptr = _forward_rows_kernel(
-        layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, penalty, noise_np,
+        *_unsigned(layout.e_ptr, layout.e_tgt), layout.weights, layout.singleton, penalty, noise_np,
         noise is not None, float(tau), bool(hard), tiny, s, rests, probs, choice, moved_end,
         miss, grouped, given.groups, given.capacity.astype(np_dtype), rooms, dvals)
     tape = FusedTape(rests, probs, choice, moved, moved_ptr, moved_end, log_value, log_ptr,
@@ -486,7 +494,7 @@ def fused_backward(layout: CoverageLayout, w: torch.Tensor, lam: float, tau: flo
     partition = tape.partition or _NO_GROUPS
     penalty = (2.0 * lam) * w.detach().to(torch.float64).numpy()
     gw = _backward_rows_kernel(
-        layout.e_ptr, layout.e_tgt, layout.t_ptr, layout.t_el, layout.weights, penalty,
+        *_unsigned(layout.e_ptr, layout.e_tgt, layout.t_ptr, layout.t_el), layout.weights, penalty,
         2.0 * lam, float(tau), bool(hard), tape.rests, tape.probs, tape.choice,
         tape.moved, tape.moved_ptr, tape.moved_end, tape.log_value, tape.log_ptr,
         tape.weighted_miss, grad.detach().to(torch.float64).contiguous().numpy(), grouped,
