@@ -101,6 +101,10 @@ class Partition:
 _NO_GROUPS = Partition(np.zeros(0, np.int64), np.zeros(0, np.float64))
 
 
+# Clearing dP by one sequential sweep over its m targets costs about as much as this many
+# of the scatter's random writes (B3, 10^6 entries: 0.27 against 1.56 ns per entry).
+_SWEEP_PER_ENTRY = 6
+
 if numba is not None:
     _jit = numba.njit(cache=True, nogil=True)
     # Sums may be reordered (vectorized gathers); nothing else is relaxed.
@@ -323,6 +327,7 @@ if numba is not None:
                     j = order[c]
                     rho[j] = min(max(rooms[t, j], 0.0), 1.0)
             count = 0
+            touched = 0  # entries of dP the scatter wrote
             dot = 0.0
             for c in range(reach[t + 1]):
                 j = order[c]
@@ -347,6 +352,7 @@ if numba is not None:
                     dz[j] = probs[t, j] * (gs[j] * rests[t, j] - dot) / tau
                 if dz[j] == 0.0:
                     continue
+                touched += np.int64(e_ptr[j + 1] - e_ptr[j])
                 for q in range(e_ptr[j], e_ptr[j + 1]):
                     miss[e_tgt[q], 1] += dz[j]
             # gs' = gs (1 - q) + vjp_gains(dz) + 2 lam w dz on V_t, with
@@ -376,6 +382,12 @@ if numba is not None:
                              - room_grad[groups[j]])
                 else:
                     gs[j] = gs[j] - gs[j] * q_j - acc + penalty[j] * dz[j]
+            # dP back to 0: one sequential sweep when the scatter's random writes would
+            # cost more (a random write costs about _SWEEP_PER_ENTRY sequential ones).
+            sweep = touched * _SWEEP_PER_ENTRY > m
+            if sweep:
+                for u in range(m):
+                    miss[u, 1] = 0.0
             for c in range(count):
                 j = support[c]
                 gw[j] -= lam2 * dz[j] * rests[t, j]
@@ -384,8 +396,9 @@ if numba is not None:
                 if dz[j] == 0.0:
                     continue
                 dz[j] = 0.0
-                for q in range(e_ptr[j], e_ptr[j + 1]):
-                    miss[e_tgt[q], 1] = 0.0
+                if not sweep:
+                    for q in range(e_ptr[j], e_ptr[j + 1]):
+                        miss[e_tgt[q], 1] = 0.0
         return gw
 
     @_jit
