@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from relax._kernels.layout import CoverageLayout
+from relax._kernels.layout import CoverageLayout, index_array
 from relax._kernels.segments import expand_ranges
 from relax._kernels.workspace import occurrences
 from relax._target_products import _LOG_ZERO, _TargetProducts
@@ -163,9 +163,8 @@ class WeightedCoverage(_TargetProducts):
             owner = np.repeat(np.arange(self._n), by_e.count.numpy())
             singleton = np.bincount(owner, weights=weights[e_tgt], minlength=self._n)
             self._lazy["coverage_layout"] = CoverageLayout(
-                e_ptr=e_ptr.astype(np.int64), e_tgt=np.ascontiguousarray(e_tgt, np.int64),
-                t_ptr=t_ptr.astype(np.int64),
-                t_el=np.ascontiguousarray(by_t.index.numpy(), np.int64),
+                e_ptr=e_ptr.astype(np.uint64), e_tgt=index_array(e_tgt, len(covered)),
+                t_ptr=t_ptr.astype(np.uint64), t_el=index_array(by_t.index.numpy(), self._n),
                 weights=weights, singleton=np.ascontiguousarray(singleton, np.float64))
         return self._lazy["coverage_layout"]
 

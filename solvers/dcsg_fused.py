@@ -446,16 +446,6 @@ if numba is not None:
         return gw
 
 
-def _unsigned(*indices: np.ndarray) -> tuple[np.ndarray, ...]:
-    """The layout's int64 index arrays viewed as uint64 (no copy; every index is >= 0).
-
-    Why: numba wraps negative indices, so each signed index read from memory costs a
-    compare and a select before its load, in the gathers and scatters that dominate the
-    kernels; unsigned ones skip it (a gather pass over B3's 10^6 entries: 1.42 SpMV
-    signed, 0.68 unsigned)."""
-    return tuple(index.view(np.uint64) for index in indices)
-
-
 def _check(w: torch.Tensor) -> None:
     if w.device.type != "cpu" or w.dtype not in DTYPES:
         raise ValueError(f"w: the fused kernels need a float32 or float64 CPU tensor, got "
@@ -491,7 +481,7 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     rooms = np.zeros(per_step, np_dtype)
     dvals = np.zeros(per_step, np_dtype)
     moved, moved_ptr, log_value, log_ptr = _forward_rows_kernel(
-        *_unsigned(layout.e_ptr, layout.e_tgt), layout.weights, layout.singleton, penalty, noise_np,
+        layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, penalty, noise_np,
         noise is not None, float(tau), bool(hard), tiny, s, rests, probs, choice, moved_end,
         miss, grouped, given.groups, given.capacity.astype(np_dtype), rooms, dvals)
     tape = FusedTape(rests, probs, choice, moved, moved_ptr, moved_end, log_value, log_ptr,
@@ -507,7 +497,7 @@ def fused_backward(layout: CoverageLayout, w: torch.Tensor, lam: float, tau: flo
     partition = tape.partition or _NO_GROUPS
     penalty = (2.0 * lam) * w.detach().to(torch.float64).numpy()
     gw = _backward_rows_kernel(
-        *_unsigned(layout.e_ptr, layout.e_tgt, layout.t_ptr, layout.t_el), layout.weights, penalty,
+        layout.e_ptr, layout.e_tgt, layout.t_ptr, layout.t_el, layout.weights, penalty,
         2.0 * lam, float(tau), bool(hard), tape.rests, tape.probs, tape.choice,
         tape.moved, tape.moved_ptr, tape.moved_end, tape.log_value, tape.log_ptr,
         tape.weighted_miss, grad.detach().to(torch.float64).contiguous().numpy(), grouped,
