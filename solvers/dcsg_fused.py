@@ -270,8 +270,9 @@ if numba is not None:
                 entry = log_value[pos:pos + width]
                 for e in range(width):
                     u = e_tgt[begin + np.uint64(e)]
-                    entry[e] = weighted_miss[u]
-                    weighted_miss[u] *= ratio
+                    value = weighted_miss[u]  # one load: the log may alias it for all numba knows
+                    entry[e] = value
+                    weighted_miss[u] = value * ratio
                 pos += width
             moved_end[t] = count_moved - row_start
         return moved, count_moved, log_value, pos, weighted_miss
@@ -299,13 +300,18 @@ if numba is not None:
             for j in range(n):
                 if first[j] == k and probs[t, j] > 0:
                     first[j] = t
-        order = np.argsort(first, kind="mergesort")
-        reach = np.zeros(k + 1, np.int64)  # |V_t|
+        # The coordinates by first step, ties by index (a counting sort), and |V_t| =
+        # reach[t], the number first supported before t.
+        reach = np.zeros(k + 2, np.int64)
         for j in range(n):
-            if first[j] < k:
-                reach[first[j] + 1] += 1
-        for t in range(k):
+            reach[first[j] + 1] += 1
+        for t in range(k + 1):
             reach[t + 1] += reach[t]
+        order = np.empty(n, np.int64)
+        fill = reach.copy()
+        for j in range(n):
+            order[fill[first[j]]] = j
+            fill[first[j]] += 1
         support = np.empty(n, np.int64)
         # Groups (solvers.dcsg._grouped_backward_block): dq = g' rho (1 - s), dd = rho dz
         # spreads over the targets, g_rho = (dz d + g' q (1 - s)) where 0 <= room <= 1, and
@@ -320,8 +326,9 @@ if numba is not None:
                 width = np.int64(e_ptr[j + 1] - e_ptr[j])
                 pos -= width
                 entry = log_value[pos:pos + width]
+                begin = e_ptr[j]
                 for e in range(width):
-                    miss[e_tgt[e_ptr[j] + np.uint64(e)], 0] = entry[e]
+                    miss[e_tgt[begin + np.uint64(e)], 0] = entry[e]
             if grouped:
                 for c in range(reach[t + 1]):
                     j = order[c]
@@ -353,8 +360,9 @@ if numba is not None:
                 if dz[j] == 0.0:
                     continue
                 touched += np.int64(e_ptr[j + 1] - e_ptr[j])
+                step = dz[j]  # hoisted: stores into miss might alias dz for all numba knows
                 for q in range(e_ptr[j], e_ptr[j + 1]):
-                    miss[e_tgt[q], 1] += dz[j]
+                    miss[e_tgt[q], 1] += step
             # gs' = gs (1 - q) + vjp_gains(dz) + 2 lam w dz on V_t, with
             # vjp_l = -sum_{u in T_l} a_u dP_u prod_{i != l covers u} (1 - s_i).
             for c in range(reach[t]):
