@@ -53,18 +53,6 @@ from comparisons.tooling.bench.sparse import (
 from comparisons.tooling.tables import fmt
 
 LAM = 1.0
-CASES = {
-    "csg": Case(solver_case("csg")),
-    "csg full re-evaluation": Case(solver_case("csg", incremental=False)),
-    "dcsg forward": Case(solver_case("dcsg", seed=0)),
-    "dcsg forward + backward": Case(solver_case("dcsg", backward=True, seed=0)),
-    "dcsg torch path forward + backward": Case(solver_case("dcsg", backward=True, seed=0,
-                                                           fused=False)),
-    "sparse products of dcsg alone": Case(sparse_products_alone),
-}
-B3_CASES = tuple(CASES)
-B3_PROBABILISTIC_CASES = ("csg", "dcsg forward + backward")
-FLAT_COSTS = ((0.0, 20.0), (0.0, 0.5))  # U(low, high), not tied to the values
 
 
 def _train_case(setting: Setting) -> Run:
@@ -75,11 +63,23 @@ def _train_case(setting: Setting) -> Run:
     return timed_forward_backward(solver, setting.w, setting.probe)
 
 
-FLAT_CASES = {
-    "csg": CASES["csg"],
-    "dcsg forward + backward": CASES["dcsg forward + backward"],
-    "dcsg train forward + backward": Case(_train_case),
+TRAIN = "dcsg train forward + backward"
+CASES = {
+    "csg": Case(solver_case("csg")),
+    "csg full re-evaluation": Case(solver_case("csg", incremental=False)),
+    "dcsg forward": Case(solver_case("dcsg", seed=0)),
+    "dcsg forward + backward": Case(solver_case("dcsg", backward=True, seed=0)),
+    "dcsg torch path forward + backward": Case(solver_case("dcsg", backward=True, seed=0,
+                                                           fused=False)),
+    TRAIN: Case(_train_case),
+    "sparse products of dcsg alone": Case(sparse_products_alone),
 }
+B3_CASES = tuple(CASES)
+B3_PROBABILISTIC_CASES = ("csg", "dcsg forward + backward")
+FLAT_COSTS = ((0.0, 20.0), (0.0, 0.5))  # U(low, high), not tied to the values
+
+
+FLAT_CASES = {case: CASES[case] for case in ("csg", "dcsg forward + backward", TRAIN)}
 UNIT = Case(spmv_case)  # every part's SpMV unit, in the same rounds as its cases
 ROUNDS = {"": "b3_repeats"}  # every size's cases in the same rounds (Part.together)
 PROFILED = "dcsg torch path forward + backward"  # the fused path is one opaque call
@@ -259,12 +259,12 @@ def _spmv_of(rows: list[dict[str, Any]], case: str, **match: Any) -> float | Non
                  and all(r[k] == v for k, v in match.items())), None)
 
 
-def _flat_target(costs: str) -> Target:
-    return Target(lambda r: f"issue 21: D-CSG forward + backward (eval) <= 100 SpMV on the "
-                            f"flat-gain instance, costs {costs} (n = "
+def _flat_target(costs: str, case: str) -> Target:
+    mode = "train" if case == TRAIN else "eval"
+    return Target(lambda r: f"issue 21: D-CSG forward + backward ({mode}) <= 100 SpMV on "
+                            f"the flat-gain instance, costs {costs} (n = "
                             f"{r['flat_gain_rows'][0]['n']})",
-                  lambda r: _spmv_of(r["flat_gain_rows"], "dcsg forward + backward",
-                                     costs=costs),
+                  lambda r: _spmv_of(r["flat_gain_rows"], case, costs=costs),
                   lambda v: v <= 100, applies=lambda r: bool(r.get("flat_gain_rows")))
 
 
@@ -282,11 +282,12 @@ TARGETS = (
     Target("D-CSG time grows about linearly in nnz (exponent of time against nnz in 0.8-1.2)",
            lambda r: r["scaling_exponent"]["dcsg forward + backward"],
            lambda e: 0.8 <= e <= 1.2, applies=lambda r: bool(r["scaling_exponent"])),
-    Target(lambda r: f"issue 21: D-CSG forward + backward <= 20 SpMV on B3's instance "
-                     f"(n = {_n(r)})",
-           lambda r: _spmv_of(r["rows"], "dcsg forward + backward", n=_n(r)),
-           lambda v: v <= 20),
-    *(_flat_target(f"U({fmt(low)}, {fmt(high)})") for low, high in FLAT_COSTS),
+    *(Target(lambda r, case=case, mode=mode: f"issue 21: D-CSG forward + backward ({mode}) "
+                                              f"<= 20 SpMV on B3's instance (n = {_n(r)})",
+             lambda r, case=case: _spmv_of(r["rows"], case, n=_n(r)), lambda v: v <= 20)
+      for case, mode in (("dcsg forward + backward", "eval"), (TRAIN, "train"))),
+    *(_flat_target(f"U({fmt(low)}, {fmt(high)})", case) for low, high in FLAT_COSTS
+      for case in ("dcsg forward + backward", TRAIN)),
 )
 
 NOTES = (
@@ -298,9 +299,10 @@ NOTES = (
     "kernel's peak-RSS mark (Linux clear_refs) and runs the case once; peak_rss_mib "
     "is the whole process's peak during the case (Python, torch, the instance "
     "included), extra_rss_mib that peak minus the RSS just before the case.",
-    "'dcsg forward' and 'dcsg forward + backward' run the default solver: on CPU "
-    "the compiled kernels of solvers.dcsg_fused (numba; per step only the moved, "
-    "re-evaluated and supported coordinates' entries are touched). 'dcsg torch "
+    "'dcsg forward' and 'dcsg forward + backward' run the default solver in eval mode: on "
+    "CPU the compiled kernels of solvers.dcsg_fused (numba; per step only the moved, "
+    "re-evaluated and supported coordinates' entries are touched); 'dcsg train forward + "
+    "backward' the same in train mode (Gumbel noise, seed 0). 'dcsg torch "
     "path' is the same solver with fused=False: four sparse products per step.",
     "'sparse products of dcsg alone': the 4 k sparse matrix-vector products of the torch "
     "path's batch-1 closed form (2 per step forward, 2 backward) and nothing else, the "

@@ -146,8 +146,10 @@ def check_b3_spmv(b3: dict) -> None:
         (costs, case) for costs in ("U(0, 20)", "U(0, 0.5)") for case in scale.FLAT_CASES]
     assert all((r["n"], r["m"], r["nnz"]) == (n, m, n * per_element) for r in flat)
     texts = [t["target"] for t in b3["targets"]]
-    assert sum("<= 100 SpMV on the flat-gain instance" in t for t in texts) == 2
-    assert any("<= 20 SpMV on B3's instance" in t for t in texts)
+    for mode in ("eval", "train"):  # issue 21 asks for both modes
+        assert sum(f"({mode}) <= 100 SpMV on the flat-gain instance" in t for t in texts) == 2
+        assert sum(f"({mode}) <= 20 SpMV on B3's instance" in t for t in texts) == 1
+    assert scale.TRAIN in {r["case"] for r in b3["rows"]}
     floors = b3["dcsg_floor_rows"]
     assert [r["instance"] for r in floors] == (
         ["B3"] * len(b3["sizes"]) + [f"flat gain, costs {c}" for c in ("U(0, 20)", "U(0, 0.5)")])
