@@ -68,26 +68,26 @@ class Tuning:
         30_000, "B5 row-products",
         "from this many incidences probabilistic coverage goes row by row at any batch")
     # D-CSG's engines, as a cost model (picoseconds) fitted by non-negative least squares
-    # to B5 fused-rows' times (the mean of two full runs' fits; B5 prints the fit of every
-    # run): the compiled kernels cost per row and step about their softmax over the
+    # to B5 fused-rows' times (the mean of two runs' fits at d04c82e; B5 prints the fit of
+    # every run): the compiled kernels cost per row and step about their softmax over the
     # elements, the torch path a fixed cost per step over the incidences that its rows
     # share, plus a smaller cost per row.
     fused_call_ps: int = _cutoff(
-        660_000_000, "B5 fused-rows", "compiled D-CSG: the cost of one call (all its rows)")
+        730_000_000, "B5 fused-rows", "compiled D-CSG: the cost of one call (all its rows)")
     fused_row_step_ps: int = _cutoff(
-        3_400_000, "B5 fused-rows", "compiled D-CSG: per row and step")
+        2_600_000, "B5 fused-rows", "compiled D-CSG: per row and step")
     fused_element_step_ps: int = _cutoff(
-        67_000, "B5 fused-rows", "compiled D-CSG: per row, step and element")
+        40_000, "B5 fused-rows", "compiled D-CSG: per row, step and element")
     fused_incidence_step_ps: int = _cutoff(
-        20, "B5 fused-rows", "compiled D-CSG: per row, step and incidence")
+        0, "B5 fused-rows", "compiled D-CSG: per row, step and incidence")
     torch_step_ps: int = _cutoff(
-        465_000_000, "B5 fused-rows", "torch D-CSG: per step, whatever the batch")
+        535_000_000, "B5 fused-rows", "torch D-CSG: per step, whatever the batch")
     torch_shared_incidence_step_ps: int = _cutoff(
-        3_900, "B5 fused-rows", "torch D-CSG: per step and incidence, whatever the batch")
+        4_100, "B5 fused-rows", "torch D-CSG: per step and incidence, whatever the batch")
     torch_element_step_ps: int = _cutoff(
-        59_000, "B5 fused-rows", "torch D-CSG: per row, step and element")
+        56_000, "B5 fused-rows", "torch D-CSG: per row, step and element")
     torch_incidence_step_ps: int = _cutoff(
-        325, "B5 fused-rows", "torch D-CSG: per row, step and incidence")
+        350, "B5 fused-rows", "torch D-CSG: per row, step and incidence")
     bag_columns: int = _cutoff(
         16, "B5 bag-columns",
         "sparse products of at least this many columns on CPU go through embedding_bag, "
