@@ -38,6 +38,7 @@ import torch
 
 from relax._kernels import greedy_compiled
 from relax._kernels.coverage_state import CoverageGreedyState, ReevaluatedCoverageState
+from relax._kernels.layout import index_array
 from relax._kernels.products import GroupLayout, leave_one_out, leave_one_out_tangent, swap_index
 from relax._kernels.segments import Segments, expand_ranges, gather_rows, segment_reduce
 from relax._kernels.workspace import scratch
@@ -439,9 +440,14 @@ class _TargetProducts(SetFunction):
         tables = self._cast_cache.get(key)
         if tables is None:
             by_e, _ = self._compressed(like)
-            tables = tuple(np.ascontiguousarray(t.numpy()) for t in (
-                by_e.start, by_e.count, by_e.index, by_e.coeffs, torch.rsub(by_e.coeffs, 1),
-                self._cast("a", self._weights, like)))
+            weights = np.ascontiguousarray(self._cast("a", self._weights, like).numpy())
+            # Unsigned indices, uint32 where they fit (relax._kernels.layout: numba wraps
+            # signed ones, and the streamed index width is memory traffic).
+            tables = (by_e.start.numpy().astype(np.uint64),
+                      by_e.count.numpy().astype(np.uint64),
+                      index_array(by_e.index.numpy(), weights.shape[0]),
+                      np.ascontiguousarray(by_e.coeffs.numpy()),
+                      np.ascontiguousarray(torch.rsub(by_e.coeffs, 1).numpy()), weights)
             tables += (greedy_compiled.singleton_gains(tables, self._unit_coeffs),)
             self._cast_cache[key] = tables
         return tables
