@@ -422,7 +422,9 @@ if numba is not None:
         moved_ptr = np.zeros(rows + 1, np.int64)
         log_ptr = np.zeros(rows + 1, np.int64)
         moved = np.empty(max(16, n), np.int64)
-        log_value = np.empty(max(64, e_tgt.shape[0]), s.dtype)
+        # Room for two passes of entries up front: a regrowth copies the whole log (B3's
+        # instance logs 1.26 passes per row; pages never written cost nothing).
+        log_value = np.empty(max(64, 2 * e_tgt.shape[0]), s.dtype)
         count_moved = 0
         pos = 0
         for r in range(rows):
