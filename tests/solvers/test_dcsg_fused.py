@@ -56,7 +56,8 @@ def test_fused_kernels_match_the_torch_path_at_scale(hard, tau):
     # Many steps on a few hundred elements: the lazy re-evaluation, the undo log and the
     # restricted backward all engage. float64, so rounding stays far below the tolerance;
     # at tau = 0.002 logits spread over more than float64's exponent range, so most
-    # probabilities underflow and the lazy bound skips coordinates.
+    # probabilities underflow and the lazy bound skips coordinates. The backward clears
+    # dP entry by entry at tau = 0.002 (23 of 24 steps) and by sweeps at 0.05 (all).
     rng = np.random.default_rng(51)
     problem, W = _instance(rng, 300, 900, 0.02, 12, batch=(2,))
     probe = torch.from_numpy(rng.standard_normal(W.shape))
