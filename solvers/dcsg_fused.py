@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from relax._kernels.prefetch import prefetch_row
 from relax.coverage import CoverageLayout
 
 try:
@@ -153,6 +154,7 @@ if numba is not None:
         logits = np.empty(n, np.float64)  # bounded logits (exact where re-evaluated)
         candidates = np.empty(n, np.int64)
         expo = np.empty(n, np.float64)
+        ratios = np.empty(n, np.float64)  # (1 - s') / (1 - s) of a step's moved factors
         # The undo log: per step, the coordinates whose factor moved (in order), and for
         # each the values of a P over its entries before it moved them.
         row_start = count_moved
@@ -202,6 +204,10 @@ if numba is not None:
             kept = 0
             for c in range(count):
                 j = candidates[c]
+                # The next row's index lines while this one is summed, if its bound passes
+                # now (high only rises: one that fails now is skipped).
+                if c + 1 < count and logits[candidates[c + 1]] - high >= cut:
+                    prefetch_row(e_ptr, e_tgt, candidates[c + 1])
                 if logits[j] - high < cut:
                     continue
                 if j != top:
@@ -243,7 +249,9 @@ if numba is not None:
                 if choice[t] < n:
                     candidates[0] = choice[t]
                     support = 1
-            # s' = s + q (1 - s); factors that moved update a P over their targets.
+            # s' = s + q (1 - s); the factors that moved are listed first (with their
+            # ratios), then update a P over their targets in that order.
+            step_start = count_moved
             for c in range(support):
                 j = candidates[c]
                 old = rests[t, j]
@@ -254,19 +262,24 @@ if numba is not None:
                 new = rest_buf[0]
                 if new == old:
                     continue
-                ratio = new / old  # old > 0: a factor at 0 cannot move
+                if count_moved == moved.shape[0]:
+                    grown_moved = np.empty(2 * count_moved, np.int64)
+                    grown_moved[:count_moved] = moved
+                    moved = grown_moved
+                moved[count_moved] = j
+                ratios[count_moved - step_start] = new / old  # old > 0: 0 cannot move
+                count_moved += 1
+            for c in range(step_start, count_moved):
+                j = moved[c]
+                if c + 1 < count_moved:
+                    prefetch_row(e_ptr, e_tgt, moved[c + 1])
+                ratio = ratios[c - step_start]
                 begin = e_ptr[j]
                 width = np.int64(e_ptr[j + 1] - begin)
                 if pos + width > log_value.shape[0]:
                     grown = np.empty(max(pos + width, 2 * log_value.shape[0]), s.dtype)
                     grown[:pos] = log_value[:pos]
                     log_value = grown
-                if count_moved == moved.shape[0]:
-                    grown_moved = np.empty(2 * count_moved, np.int64)
-                    grown_moved[:count_moved] = moved
-                    moved = grown_moved
-                moved[count_moved] = j
-                count_moved += 1
                 entry = log_value[pos:pos + width]
                 for e in range(width):
                     u = e_tgt[begin + np.uint64(e)]
@@ -323,6 +336,8 @@ if numba is not None:
             start = moved_end[t - 1] if t > 0 else 0
             for c in range(moved_end[t] - 1, start - 1, -1):  # a P as it was at step t
                 j = moved[c]
+                if c > start:
+                    prefetch_row(e_ptr, e_tgt, moved[c - 1])
                 width = np.int64(e_ptr[j + 1] - e_ptr[j])
                 pos -= width
                 entry = log_value[pos:pos + width]
@@ -348,6 +363,8 @@ if numba is not None:
             # dz = p (dq - <p, dq>) / tau with dq = gs (1 - s); dP_u = sum_{j covers u} dz_j
             for c in range(count):
                 j = support[c]
+                if c + 1 < count:
+                    prefetch_row(e_ptr, e_tgt, support[c + 1])
                 if grouped:
                     dz[j] = probs[t, j] * (gs[j] * rho[j] * rests[t, j] - dot) / tau
                     if 0.0 <= rooms[t, j] <= 1.0:
@@ -367,6 +384,8 @@ if numba is not None:
             # vjp_l = -sum_{u in T_l} a_u dP_u prod_{i != l covers u} (1 - s_i).
             for c in range(reach[t]):
                 j = order[c]
+                if c + 1 < reach[t]:
+                    prefetch_row(e_ptr, e_tgt, order[c + 1])
                 rest = rests[t, j]
                 acc = 0.0
                 if rest > 0:
@@ -405,6 +424,8 @@ if numba is not None:
                     continue
                 dz[j] = 0.0
                 if not sweep:
+                    if c + 1 < count:
+                        prefetch_row(e_ptr, e_tgt, support[c + 1])
                     for q in range(e_ptr[j], e_ptr[j + 1]):
                         miss[e_tgt[q], 1] = 0.0
         return gw
