@@ -44,8 +44,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from relax._kernels.prefetch import prefetch_row
 from relax.coverage import CoverageLayout
+from solvers._prefetch import prefetch_row
 
 try:
     import numba

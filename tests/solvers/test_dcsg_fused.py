@@ -217,3 +217,26 @@ def test_grouped_kernels_float32_batches_and_feasibility():
     w = W.clone().requires_grad_()
     assert torch.autograd.gradcheck(lambda v: make("dcsg", problem, tau=0.5, noise=False,
                                                    fused=True)(v), (w[:1, :1],))
+
+
+def test_prefetch_row_reads_nothing_and_changes_nothing():
+    # A prefetch is a hint: rows of any width (empty, one line, several lines, the last
+    # row of the array) compile and run, and the arrays keep their values.
+    import numba
+
+    from solvers._prefetch import prefetch_row
+
+    @numba.njit
+    def walk(ptr, index):
+        total = 0
+        for j in range(ptr.shape[0] - 1):
+            prefetch_row(ptr, index, j)
+            for q in range(ptr[j], ptr[j + 1]):
+                total += index[q]
+        return total
+
+    ptr = np.array([0, 0, 1, 17, 40, 40], np.uint64)
+    for dtype in (np.uint32, np.uint64):
+        index = np.arange(40, dtype=dtype)
+        assert walk(ptr, index) == sum(range(40))
+        np.testing.assert_array_equal(index, np.arange(40))

@@ -1,5 +1,6 @@
-"""Software prefetch for the compiled kernels: a hint that asks the CPU to start fetching
-a cache line a later iteration will read (LLVM's ``llvm.prefetch``). It changes no value.
+"""Software prefetch for the compiled D-CSG kernels (:mod:`solvers.dcsg_fused`): a hint
+that asks the CPU to start fetching a cache line a later iteration will read (LLVM's
+``llvm.prefetch``). It changes no value.
 
 Why: the kernels walk rows of a CSR index array in orders the hardware prefetcher cannot
 guess (a softmax support, the coordinates by first support step), so each row's first
