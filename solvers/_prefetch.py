@@ -5,9 +5,10 @@ that asks the CPU to start fetching a cache line a later iteration will read (LL
 Why: the kernels walk rows of a CSR index array in orders the hardware prefetcher cannot
 guess (a softmax support, the coordinates by first support step), so each row's first
 index lines arrive only when the loop reaches them, and its gathers wait on them.
-Requesting the next row's lines while the current one is summed overlaps that wait: on
-B3's incidence (10^6 entries, 7% of the rows in random order) a gather pass costs 2.0 SpMV
-without it and 1.3 with it (bench B3 measures the kernels that use it).
+Requesting the next row's lines while the current one is summed overlaps that wait: over
+B3's incidence (10^6 entries), the backward's gather of (P, dP) pairs on 7% of the rows in
+random order cost 2.0 SpMV per pass without it and 1.3 with it in an ad-hoc measurement
+(bench B3 measures the kernels that use it).
 
 Reference: the LLVM Language Reference Manual, ``llvm.prefetch``.
 """
