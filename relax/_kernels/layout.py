@@ -17,11 +17,12 @@ class CoverageLayout:
     ``t_el[t_ptr[u]:t_ptr[u + 1]]`` the elements of target ``u``, ``weights`` the ``a_u``,
     ``singleton`` the gains at ``s = 0``.
 
-    The index arrays are unsigned, the smallest type that holds them (:func:`index_array`):
-    numba wraps negative indices, so each signed index a kernel reads from memory costs a
-    compare and a select before its load, and the per-entry arrays are streamed once per
-    pass, so their width is memory traffic (a gather pass over 10^6 entries: int64 1.42
-    SpMV, uint64 0.68; a scatter over 7% of them 35% faster in uint32 than in uint64).
+    Every index array is unsigned: the row pointers uint64, the per-entry indices the
+    narrower of uint32 and uint64 that holds them (:func:`index_array`). numba wraps
+    negative indices, so each signed index a kernel reads from memory costs a compare and
+    a select before its load; and the per-entry arrays are streamed once per pass, so their
+    width is memory traffic (a gather pass over 10^6 entries: int64 1.42 SpMV, uint64 0.68;
+    a scatter over 7% of them 35% faster in uint32 than in uint64).
     """
 
     e_ptr: np.ndarray  # (n + 1,) uint64
