@@ -174,7 +174,7 @@ if numba is not None:
             rest_t = rests[t]
             for j in range(n):
                 rest_t[j] = 1.0 - s[j]
-            if has_noise:
+            if has_noise:  # _logit written out: a call in the loop keeps it scalar
                 for j in range(n):
                     logits[j] = (rho[j] * (gains[j] - penalty[j] * rest_t[j])
                                  + noise[t, j]) / tau
