@@ -19,6 +19,11 @@ result to rounding:
   support, and the gradient with respect to ``s`` before step ``t`` is read later only on
   the supports of the steps before ``t``: its vector-Jacobian product is evaluated there.
 
+What remains is random access to ``a P`` and ``dP`` at the targets of a few high-gain
+rows, evaluated again and again. A call gives targets local ids in the order its rows
+first read them (:class:`Local`), so those rows' targets share cache lines. Ids are
+labels: every sum runs over the same entries in the same order, so results do not change.
+
 Per step the kernels cost ``O(n)`` plus the entries of the moved, re-evaluated and
 supported coordinates. Sums are float64; ``s``, ``1 - s`` and ``p`` are rounded to the
 working dtype as the torch path keeps them. The stop branch, Gumbel noise, ``hard``
@@ -39,7 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -78,7 +83,11 @@ class FusedTape:
     moved_end: np.ndarray  # (R, k) int64: end of each step's coordinates in the row's part
     log_value: np.ndarray  # (L,) working dtype: a P over their entries before each moved them
     log_ptr: np.ndarray  # (R + 1,) int64: each row's start in ``log_value``
-    weighted_miss: np.ndarray  # (R, m') working dtype: a P after the last step
+    weighted_miss: np.ndarray  # (R, m') working dtype: a P after the last step, by local id
+    # The forward's local target ids (see _forward_rows_kernel), valid on the rows it read:
+    local_tgt: np.ndarray  # (nnz,) like CoverageLayout.e_tgt, each entry's local id
+    target_of: np.ndarray  # (m',) the layout's target of each local id
+    row_targets: np.ndarray  # (R,) int64: the ids assigned by the end of each row
     # With groups (else (R, 0, 0)): each step's room c_r - sum_{i in r} s_i per element,
     # and the unscaled gain d = gains - 2 lam w (1 - s) on the step's support.
     rooms: np.ndarray  # (R, k, n) working dtype
@@ -102,6 +111,20 @@ class Partition:
 _NO_GROUPS = Partition(np.zeros(0, np.int64), np.zeros(0, np.float64))
 
 
+class Local(NamedTuple):
+    """A batch's local target ids, assigned in the order its rows first read targets:
+    ``e_tgt`` the layout's rows in them (valid where ``mapped``), ``local_of`` each
+    target's id (``m'`` while it has none), ``target_of`` the inverse, ``weights`` the
+    ``a_u`` by id in the working dtype."""
+
+    e_tgt: np.ndarray  # (nnz,) like CoverageLayout.e_tgt
+    local_of: np.ndarray  # (m',)
+    target_of: np.ndarray  # (m',)
+    weights: np.ndarray  # (m',) working dtype
+    mapped: np.ndarray  # (n,) bool: the rows written in local ids
+    fresh: np.ndarray  # (longest row,) int64 scratch: a row's positions without an id
+
+
 # Clearing dP by one sequential sweep over its m targets costs about as much as this many
 # of the scatter's random writes (B3, 10^6 entries: 0.27 against 1.56 ns per entry).
 _SWEEP_PER_ENTRY = 6
@@ -119,6 +142,37 @@ if numba is not None:
         return acc
 
     @_jit
+    def _localize(j: int, e_ptr: Any, e_tgt: Any, weights: Any, local: Local,
+                  weighted_miss: Any, assigned: int) -> int:
+        """Row ``j`` in local target ids, written to ``local.e_tgt``: a target seen for
+        the first time gets the next free id, and its ``a_u`` (in the working dtype) goes
+        to ``local.weights`` and ``weighted_miss``. Returns the number of ids assigned."""
+        unset = local.local_of.shape[0]  # no local id reaches m'
+        begin = e_ptr[j]
+        width = np.int64(e_ptr[j + 1] - begin)
+        row = local.e_tgt[begin:begin + width]
+        fresh = local.fresh
+        # Branch-free: gather the ids, list the positions without one (a row's targets
+        # are distinct, so none repeats), then number those in row order.
+        count = 0
+        for e in range(width):
+            v = local.local_of[e_tgt[begin + np.uint64(e)]]
+            row[e] = v
+            fresh[count] = e
+            count += v == unset
+        for c in range(count):
+            e = fresh[c]
+            u = e_tgt[begin + np.uint64(e)]
+            v = assigned + c
+            row[e] = v
+            local.local_of[u] = v
+            local.target_of[v] = u
+            local.weights[v] = weights[u]
+            weighted_miss[v] = local.weights[v]
+        local.mapped[j] = True
+        return assigned + count
+
+    @_jit
     def _logit(gain: float, penalty: float, rest: float, rho: float, noise: Any,
                has_noise: bool, t: int, j: int, tau: float) -> float:
         """``(rho_j (gain - 2 lam w_j (1 - s_j)) + G_tj) / tau`` (``rho_j = 1`` without
@@ -133,10 +187,13 @@ if numba is not None:
                         noise: Any, has_noise: bool, tau: float, hard: bool, tiny: float,
                         s: Any, rests: Any, probs: Any, choice: Any, moved_end: Any,
                         grouped: bool, groups: Any, capacity: Any, rooms: Any, dvals: Any,
-                        moved: Any, count_moved: int, log_value: Any, pos: int) -> Any:
+                        moved: Any, count_moved: int, log_value: Any, pos: int,
+                        local: Local, assigned: int) -> Any:
         """One row's ``k`` steps; its undo log appended to the batch's (``moved`` from
-        ``count_moved``, ``log_value`` from ``pos``, each doubled when full). Returns the
-        buffers (new ones if they grew), their ends and ``a P`` after the last step."""
+        ``count_moved``, ``log_value`` from ``pos``, each doubled when full), its rows
+        given local target ids as it first reads them (``local``, ``assigned`` ids so
+        far). Returns the buffers (new ones if they grew), their ends, ``a P`` after the
+        last step (by local id) and the number of ids assigned."""
         n = s.shape[0]
         k = rests.shape[0]
         cut = math.log(tiny)
@@ -149,7 +206,8 @@ if numba is not None:
         move_buf = np.empty(1, s.dtype)  # rounds rho (1 - s) to the working dtype
         # a_u P_u (P = 1 at s = 0) in the working dtype, as the torch path keeps P: the
         # gathers' random reads cost by footprint (float32 halves it).
-        weighted_miss = weights.astype(s.dtype)
+        weighted_miss = np.empty(weights.shape[0], s.dtype)  # by local id
+        weighted_miss[:assigned] = local.weights[:assigned]
         gains = singleton.copy()  # upper bounds; exact where re-evaluated
         logits = np.empty(n, np.float64)  # bounded logits (exact where re-evaluated)
         candidates = np.empty(n, np.int64)
@@ -191,7 +249,10 @@ if numba is not None:
             # than -cut has p = 0, and the remaining ones are re-evaluated.
             high = stop
             if top >= 0:
-                gains[top] = _gain(top, e_ptr, e_tgt, weighted_miss)
+                if not local.mapped[top]:
+                    assigned = _localize(top, e_ptr, e_tgt, weights, local, weighted_miss,
+                                         assigned)
+                gains[top] = _gain(top, e_ptr, local.e_tgt, weighted_miss)
                 logits[top] = _logit(gains[top], penalty[top], rests[t, top], rho[top], noise,
                                      has_noise, t, top, tau)
                 high = max(high, logits[top])
@@ -207,11 +268,15 @@ if numba is not None:
                 # The next row's index lines while this one is summed, if its bound passes
                 # now (high only rises: one that fails now is skipped).
                 if c + 1 < count and logits[candidates[c + 1]] - high >= cut:
-                    prefetch_row(e_ptr, e_tgt, candidates[c + 1])
+                    ahead = candidates[c + 1]
+                    prefetch_row(e_ptr, local.e_tgt if local.mapped[ahead] else e_tgt, ahead)
                 if logits[j] - high < cut:
                     continue
                 if j != top:
-                    gains[j] = _gain(j, e_ptr, e_tgt, weighted_miss)
+                    if not local.mapped[j]:
+                        assigned = _localize(j, e_ptr, e_tgt, weights, local, weighted_miss,
+                                             assigned)
+                    gains[j] = _gain(j, e_ptr, local.e_tgt, weighted_miss)
                     logits[j] = _logit(gains[j], penalty[j], rests[t, j], rho[j], noise,
                                        has_noise, t, j, tau)
                     high = max(high, logits[j])
@@ -271,8 +336,8 @@ if numba is not None:
                 count_moved += 1
             for c in range(step_start, count_moved):
                 j = moved[c]
-                if c + 1 < count_moved:
-                    prefetch_row(e_ptr, e_tgt, moved[c + 1])
+                if c + 1 < count_moved:  # every moved row was evaluated: it is local
+                    prefetch_row(e_ptr, local.e_tgt, moved[c + 1])
                 ratio = ratios[c - step_start]
                 begin = e_ptr[j]
                 width = np.int64(e_ptr[j + 1] - begin)
@@ -282,27 +347,29 @@ if numba is not None:
                     log_value = grown
                 entry = log_value[pos:pos + width]
                 for e in range(width):
-                    u = e_tgt[begin + np.uint64(e)]
+                    u = local.e_tgt[begin + np.uint64(e)]
                     value = weighted_miss[u]  # one load: the log may alias it for all numba knows
                     entry[e] = value
                     weighted_miss[u] = value * ratio
                 pos += width
             moved_end[t] = count_moved - row_start
-        return moved, count_moved, log_value, pos, weighted_miss
+        return moved, count_moved, log_value, pos, weighted_miss, assigned
 
     @_jit_sums
-    def _backward_kernel(e_ptr: Any, e_tgt: Any, t_ptr: Any, t_el: Any, weights: Any,
-                         penalty: Any, lam2: float, tau: float, hard: bool, rests: Any,
-                         probs: Any, choice: Any, moved: Any, moved_end: Any,
-                         log_value: Any, final_miss: Any, grad: Any, grouped: bool,
-                         groups: Any, n_groups: int, rooms: Any, dvals: Any) -> Any:
+    def _backward_kernel(e_ptr: Any, e_tgt: Any, target_of: Any, m: int, t_ptr: Any,
+                         t_el: Any, weights: Any, penalty: Any, lam2: float, tau: float,
+                         hard: bool, rests: Any, probs: Any, choice: Any, moved: Any,
+                         moved_end: Any, log_value: Any, final_miss: Any, grad: Any,
+                         grouped: bool, groups: Any, n_groups: int, rooms: Any,
+                         dvals: Any) -> Any:
+        """One row's backward, in the forward's local target ids (``e_tgt``; the row's
+        first ``m`` ids, ``target_of`` the layout's target of each)."""
         k, n = rests.shape
-        m = weights.shape[0]
         # a P and dP side by side in the working dtype (miss[u, 0], miss[u, 1]): the
         # vector-Jacobian product reads both at random targets, its main cost, and a pair
         # shares one cache line (float64 pairs, or a step tag, cost more).
         miss = np.zeros((m, 2), rests.dtype)
-        miss[:, 0] = final_miss
+        miss[:, 0] = final_miss[:m]
         gs = grad.copy()  # the cotangent of s after the step being undone
         gw = np.zeros(n, np.float64)
         dz = np.zeros(n, np.float64)
@@ -398,8 +465,9 @@ if numba is not None:
                         u = e_tgt[q]
                         if miss[u, 1] == 0:
                             continue
-                        others = weights[u]
-                        for r in range(t_ptr[u], t_ptr[u + np.uint64(1)]):
+                        target = target_of[u]
+                        others = weights[target]
+                        for r in range(t_ptr[target], t_ptr[target + np.uint64(1)]):
                             if t_el[r] != j:
                                 others *= rests[t, t_el[r]]
                         acc += miss[u, 1] * others
@@ -443,6 +511,19 @@ if numba is not None:
         moved_ptr = np.zeros(rows + 1, np.int64)
         log_ptr = np.zeros(rows + 1, np.int64)
         moved = np.empty(max(16, n), np.int64)
+        m = weights.shape[0]
+        max_width = 0
+        for j in range(n):
+            max_width = max(max_width, np.int64(e_ptr[j + 1] - e_ptr[j]))
+        # Local target ids in the order the rows first read them: the targets of the rows
+        # a call evaluates (its few high-gain ones) sit together, so their a P and dP share
+        # cache lines (ids are labels: every sum runs over the same entries in the same
+        # order). The batch's rows share one numbering.
+        local = Local(np.empty_like(e_tgt), np.full(m, m, e_tgt.dtype),
+                      np.empty(m, e_tgt.dtype), np.empty(m, s.dtype), np.zeros(n, np.bool_),
+                      np.empty(max_width, np.int64))
+        row_targets = np.zeros(rows, np.int64)
+        assigned = 0
         # Room for two passes of entries up front: a regrowth copies the whole log (B3's
         # instance logs 1.26 passes per row; pages never written cost nothing).
         log_value = np.empty(max(64, 2 * e_tgt.shape[0]), s.dtype)
@@ -450,17 +531,20 @@ if numba is not None:
         pos = 0
         for r in range(rows):
             row_noise = noise[r] if has_noise else noise[0]
-            moved, count_moved, log_value, pos, miss = _forward_kernel(
+            moved, count_moved, log_value, pos, miss, assigned = _forward_kernel(
                 e_ptr, e_tgt, weights, singleton, penalty[r], row_noise, has_noise, tau,
                 hard, tiny, s[r], rests[r], probs[r], choice[r], moved_end[r], grouped,
-                groups, capacity, rooms[r], dvals[r], moved, count_moved, log_value, pos)
-            weighted_miss[r] = miss
+                groups, capacity, rooms[r], dvals[r], moved, count_moved, log_value, pos,
+                local, assigned)
+            weighted_miss[r, :assigned] = miss[:assigned]
+            row_targets[r] = assigned
             moved_ptr[r + 1] = count_moved
             log_ptr[r + 1] = pos
-        return moved[:count_moved], moved_ptr, log_value[:pos], log_ptr
+        return moved[:count_moved], moved_ptr, log_value[:pos], log_ptr, local, row_targets
 
     @_jit
-    def _backward_rows_kernel(e_ptr: Any, e_tgt: Any, t_ptr: Any, t_el: Any, weights: Any,
+    def _backward_rows_kernel(e_ptr: Any, e_tgt: Any, target_of: Any, row_targets: Any,
+                              t_ptr: Any, t_el: Any, weights: Any,
                               penalty: Any, lam2: float, tau: float, hard: bool, rests: Any,
                               probs: Any, choice: Any, moved: Any, moved_ptr: Any,
                               moved_end: Any, log_value: Any, log_ptr: Any, final_miss: Any,
@@ -470,7 +554,8 @@ if numba is not None:
         gw = np.empty(grad.shape, np.float64)
         for r in range(grad.shape[0]):
             gw[r] = _backward_kernel(
-                e_ptr, e_tgt, t_ptr, t_el, weights, penalty[r], lam2, tau, hard, rests[r],
+                e_ptr, e_tgt, target_of, row_targets[r], t_ptr, t_el, weights, penalty[r],
+                lam2, tau, hard, rests[r],
                 probs[r], choice[r], moved[moved_ptr[r]:moved_ptr[r + 1]], moved_end[r],
                 log_value[log_ptr[r]:log_ptr[r + 1]], final_miss[r], grad[r], grouped, groups,
                 n_groups, rooms[r], dvals[r])
@@ -511,12 +596,12 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     per_step = (rows, k, n) if grouped else (rows, 0, 0)
     rooms = np.zeros(per_step, np_dtype)
     dvals = np.zeros(per_step, np_dtype)
-    moved, moved_ptr, log_value, log_ptr = _forward_rows_kernel(
+    moved, moved_ptr, log_value, log_ptr, local, row_targets = _forward_rows_kernel(
         layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, penalty, noise_np,
         noise is not None, float(tau), bool(hard), tiny, s, rests, probs, choice, moved_end,
         miss, grouped, given.groups, given.capacity.astype(np_dtype), rooms, dvals)
     tape = FusedTape(rests, probs, choice, moved, moved_ptr, moved_end, log_value, log_ptr,
-                     miss, rooms, dvals, partition)
+                     miss, local.e_tgt, local.target_of, row_targets, rooms, dvals, partition)
     return torch.from_numpy(s), tape
 
 
@@ -528,7 +613,8 @@ def fused_backward(layout: CoverageLayout, w: torch.Tensor, lam: float, tau: flo
     partition = tape.partition or _NO_GROUPS
     penalty = (2.0 * lam) * w.detach().to(torch.float64).numpy()
     gw = _backward_rows_kernel(
-        layout.e_ptr, layout.e_tgt, layout.t_ptr, layout.t_el, layout.weights, penalty,
+        layout.e_ptr, tape.local_tgt, tape.target_of, tape.row_targets, layout.t_ptr,
+        layout.t_el, layout.weights, penalty,
         2.0 * lam, float(tau), bool(hard), tape.rests, tape.probs, tape.choice,
         tape.moved, tape.moved_ptr, tape.moved_end, tape.log_value, tape.log_ptr,
         tape.weighted_miss, grad.detach().to(torch.float64).contiguous().numpy(), grouped,
