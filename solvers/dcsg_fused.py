@@ -69,20 +69,28 @@ def available() -> bool:
 
 @dataclass
 class FusedTape:
-    """What the backward of a batch of rows needs: per row and step ``1 - s`` and the
-    softmax, the choices, the undo log of ``a P`` and its value after the last step. The
-    rows' logs have different lengths: they are concatenated, row ``r``'s entries in
-    ``moved[moved_ptr[r]:moved_ptr[r + 1]]`` (its steps' ends relative to that start in
-    ``moved_end[r]``) and ``log_value[log_ptr[r]:log_ptr[r + 1]]``."""
+    """What the backward of a batch of rows needs, sparse: per row its last ``1 - s``,
+    each coordinate's first supported step, and per step the choice, the stop
+    probability, the coordinates with a non-zero probability (index order, with it), the
+    coordinates whose factor moved (with ``1 - s`` before) and the undo log of ``a P``
+    over their entries. Lists hold the rows one after the other: row ``r``'s part of
+    ``moved`` / ``moved_rest``, ``nonzero`` / ``nonzero_p`` and ``log_value`` starts at
+    ``starts[0, r]``, ``starts[1, r]`` and ``starts[2, r]``, its steps' ends relative to
+    that start in ``moved_end[r]`` and ``nonzero_end[r]``. :meth:`rests` and
+    :meth:`probs` give the dense per-step arrays."""
 
-    rests: np.ndarray  # (R, k, n) working dtype: 1 - s before each step
-    probs: np.ndarray  # (R, k, n + 1) working dtype: the softmax, stop last
+    rest: np.ndarray  # (R, n) working dtype: 1 - s after the last step
+    first: np.ndarray  # (R, n) int64: the first step with p_j > 0 (k where none)
     choice: np.ndarray  # (R, k) int64: the argmax of each step's softmax (n: stop)
-    moved: np.ndarray  # (M,) int64: the coordinates whose factor moved, row by row, step by step
-    moved_ptr: np.ndarray  # (R + 1,) int64: each row's start in ``moved``
-    moved_end: np.ndarray  # (R, k) int64: end of each step's coordinates in the row's part
+    stop_p: np.ndarray  # (R, k) working dtype: the stop probability of each step
+    moved: np.ndarray  # (M,) int64: the coordinates whose factor moved, step by step
+    moved_rest: np.ndarray  # (M,) working dtype: their 1 - s before the step moved it
+    moved_end: np.ndarray  # (R, k) int64
+    nonzero: np.ndarray  # (S,) int64: the coordinates with p > 0, step by step
+    nonzero_p: np.ndarray  # (S,) working dtype: their probabilities
+    nonzero_end: np.ndarray  # (R, k) int64
     log_value: np.ndarray  # (L,) working dtype: a P over their entries before each moved them
-    log_ptr: np.ndarray  # (R + 1,) int64: each row's start in ``log_value``
+    starts: np.ndarray  # (3, R + 1) int64: each row's start in the three lists
     weighted_miss: np.ndarray  # (R, m') working dtype: a P after the last step, by local id
     # The forward's local target ids (see _forward_rows_kernel), valid on the rows it read:
     local_tgt: np.ndarray  # (nnz,) like CoverageLayout.e_tgt, each entry's local id
@@ -93,6 +101,32 @@ class FusedTape:
     rooms: np.ndarray  # (R, k, n) working dtype
     dvals: np.ndarray  # (R, k, n) working dtype
     partition: Partition | None  # the groups the forward ran with (None: without)
+
+    def rests(self, row: int) -> np.ndarray:
+        """Row ``row``'s ``1 - s`` before each step, ``(k, n)``: the last one with the
+        moves undone step by step."""
+        k = self.choice.shape[1]
+        out = np.empty((k, self.rest.shape[1]), self.rest.dtype)
+        rest = self.rest[row].copy()
+        moved = self.moved[self.starts[0, row]:self.starts[0, row + 1]]
+        before = self.moved_rest[self.starts[0, row]:self.starts[0, row + 1]]
+        ends = np.concatenate([[0], self.moved_end[row]])
+        for t in range(k - 1, -1, -1):
+            rest[moved[ends[t]:ends[t + 1]]] = before[ends[t]:ends[t + 1]]
+            out[t] = rest
+        return out
+
+    def probs(self, row: int) -> np.ndarray:
+        """Row ``row``'s softmax at each step, ``(k, n + 1)`` (the stop last)."""
+        k, n = self.choice.shape[1], self.rest.shape[1]
+        out = np.zeros((k, n + 1), self.rest.dtype)
+        out[:, n] = self.stop_p[row]
+        index = self.nonzero[self.starts[1, row]:self.starts[1, row + 1]]
+        value = self.nonzero_p[self.starts[1, row]:self.starts[1, row + 1]]
+        ends = np.concatenate([[0], self.nonzero_end[row]])
+        for t in range(k):
+            out[t, index[ends[t]:ends[t + 1]]] = value[ends[t]:ends[t + 1]]
+        return out
 
 
 @dataclass(frozen=True)
@@ -173,6 +207,16 @@ if numba is not None:
         return assigned + count
 
     @_jit
+    def _grown(buffer: Any, used: int, need: int) -> Any:
+        """``buffer`` with room for ``need`` entries: itself, or a copy of its first
+        ``used`` entries into one at least twice as long."""
+        if need <= buffer.shape[0]:
+            return buffer
+        out = np.empty(max(need, 2 * buffer.shape[0]), buffer.dtype)
+        out[:used] = buffer[:used]
+        return out
+
+    @_jit
     def _logit(gain: float, penalty: float, rest: float, rho: float, noise: Any,
                has_noise: bool, t: int, j: int, tau: float) -> float:
         """``(rho_j (gain - 2 lam w_j (1 - s_j)) + G_tj) / tau`` (``rho_j = 1`` without
@@ -185,17 +229,20 @@ if numba is not None:
     @_jit
     def _forward_kernel(e_ptr: Any, e_tgt: Any, weights: Any, singleton: Any, penalty: Any,
                         noise: Any, has_noise: bool, tau: float, hard: bool, tiny: float,
-                        s: Any, rests: Any, probs: Any, choice: Any, moved_end: Any,
-                        grouped: bool, groups: Any, capacity: Any, rooms: Any, dvals: Any,
-                        moved: Any, count_moved: int, log_value: Any, pos: int,
-                        local: Local, assigned: int) -> Any:
-        """One row's ``k`` steps; its undo log appended to the batch's (``moved`` from
-        ``count_moved``, ``log_value`` from ``pos``, each doubled when full), its rows
-        given local target ids as it first reads them (``local``, ``assigned`` ids so
-        far). Returns the buffers (new ones if they grew), their ends, ``a P`` after the
-        last step (by local id) and the number of ids assigned."""
+                        s: Any, rest: Any, stop_p: Any, first: Any, choice: Any,
+                        moved_end: Any, nonzero_end: Any, grouped: bool, groups: Any,
+                        capacity: Any, rooms: Any, dvals: Any, lists: Any, ends: Any,
+                        local: Local) -> Any:
+        """One row's ``k`` steps from ``s = 0`` (``rest = 1 - s`` kept beside it); its
+        tape appended to the batch's ``lists`` (``moved``, ``moved_rest``, ``nonzero``,
+        ``nonzero_p``, ``log_value``, each doubled when full) after their ``ends``, its
+        rows given local target ids as it first reads them (``local``; ``ends[3]`` ids so
+        far). Returns the lists (new ones if they grew), their ends and ``a P`` after the
+        last step (by local id)."""
+        moved, moved_rest, nonzero, nonzero_p, log_value = lists
+        count_moved, count_nonzero, pos, assigned = ends
         n = s.shape[0]
-        k = rests.shape[0]
+        k = choice.shape[0]
         cut = math.log(tiny)
         # Groups: rho_j = clip(c_r - sum_{i in r} s_i, 0, 1) scales each logit and move
         # (1 without groups, which leaves every product exact). rho >= 0, so a bound on
@@ -216,6 +263,7 @@ if numba is not None:
         # The undo log: per step, the coordinates whose factor moved (in order), and for
         # each the values of a P over its entries before it moved them.
         row_start = count_moved
+        row_nonzero = count_nonzero
         rest_buf = np.empty(1, s.dtype)  # rounds 1 - s to the working dtype
         for t in range(k):
             if grouped:
@@ -227,18 +275,15 @@ if numba is not None:
                     rooms[t, j] = room_buf[0]
                     rho[j] = min(max(room_buf[0], 0.0), 1.0)
             stop = noise[t, n] / tau if has_noise else 0.0
-            # Three plain loops, not one: the first two vectorize (the argmax's carried
-            # index would keep a fused loop scalar), the same values in the same order.
-            rest_t = rests[t]
-            for j in range(n):
-                rest_t[j] = 1.0 - s[j]
+            # Two plain loops, not one: the first vectorizes (the argmax's carried index
+            # would keep a fused loop scalar), the same values in the same order.
             if has_noise:  # _logit written out: a call in the loop keeps it scalar
                 for j in range(n):
-                    logits[j] = (rho[j] * (gains[j] - penalty[j] * rest_t[j])
+                    logits[j] = (rho[j] * (gains[j] - penalty[j] * rest[j])
                                  + noise[t, j]) / tau
             else:
                 for j in range(n):
-                    logits[j] = rho[j] * (gains[j] - penalty[j] * rest_t[j]) / tau
+                    logits[j] = rho[j] * (gains[j] - penalty[j] * rest[j]) / tau
             best = -np.inf
             top = -1
             for j in range(n):
@@ -253,7 +298,7 @@ if numba is not None:
                     assigned = _localize(top, e_ptr, e_tgt, weights, local, weighted_miss,
                                          assigned)
                 gains[top] = _gain(top, e_ptr, local.e_tgt, weighted_miss)
-                logits[top] = _logit(gains[top], penalty[top], rests[t, top], rho[top], noise,
+                logits[top] = _logit(gains[top], penalty[top], rest[top], rho[top], noise,
                                      has_noise, t, top, tau)
                 high = max(high, logits[top])
             count = 0
@@ -277,7 +322,7 @@ if numba is not None:
                         assigned = _localize(j, e_ptr, e_tgt, weights, local, weighted_miss,
                                              assigned)
                     gains[j] = _gain(j, e_ptr, local.e_tgt, weighted_miss)
-                    logits[j] = _logit(gains[j], penalty[j], rests[t, j], rho[j], noise,
+                    logits[j] = _logit(gains[j], penalty[j], rest[j], rho[j], noise,
                                        has_noise, t, j, tau)
                     high = max(high, logits[j])
                 candidates[kept] = j
@@ -291,24 +336,35 @@ if numba is not None:
                 expo[c] = e if e >= tiny else 0.0
                 total += expo[c]
             p_stop = math.exp(stop - high) / total
-            probs[t, n] = p_stop if p_stop >= tiny else 0.0
-            best_p = probs[t, n]
+            stop_p[t] = p_stop if p_stop >= tiny else 0.0
+            best_p = stop_p[t]
             choice[t] = n
+            # The non-zero probabilities, listed in index order (rounded to the working
+            # dtype in the list, as the torch path keeps them).
+            nonzero = _grown(nonzero, count_nonzero, count_nonzero + count)
+            nonzero_p = _grown(nonzero_p, count_nonzero, count_nonzero + count)
+            step_nonzero = count_nonzero
             support = 0
             for c in range(count):
                 j = candidates[c]
                 p = expo[c] / total
                 if p < tiny:
                     continue
-                probs[t, j] = p
+                nonzero[count_nonzero] = j
+                nonzero_p[count_nonzero] = p
+                p_j = nonzero_p[count_nonzero]
+                count_nonzero += 1
+                if first[j] == k:
+                    first[j] = t
                 if grouped:  # the unscaled gain, for the backward's derivative in rho
-                    dvals[t, j] = gains[j] - penalty[j] * rests[t, j]
+                    dvals[t, j] = gains[j] - penalty[j] * rest[j]
                 # argmax with torch's ties (the lowest index; the stop logit is last)
-                if probs[t, j] > best_p or (probs[t, j] == best_p and choice[t] == n):
-                    best_p = probs[t, j]
+                if p_j > best_p or (p_j == best_p and choice[t] == n):
+                    best_p = p_j
                     choice[t] = j
                 candidates[support] = j
                 support += 1
+            nonzero_end[t] = count_nonzero - row_nonzero
             if hard:
                 support = 0
                 if choice[t] < n:
@@ -317,21 +373,21 @@ if numba is not None:
             # s' = s + q (1 - s); the factors that moved are listed first (with their
             # ratios), then update a P over their targets in that order.
             step_start = count_moved
+            moved = _grown(moved, count_moved, count_moved + support)
+            moved_rest = _grown(moved_rest, count_moved, count_moved + support)
             for c in range(support):
                 j = candidates[c]
-                old = rests[t, j]
-                q = 1.0 if hard else probs[t, j]
+                old = rest[j]
+                q = 1.0 if hard else nonzero_p[step_nonzero + c]
                 move_buf[0] = rho[j] * old
                 s[j] = s[j] + q * move_buf[0]
                 rest_buf[0] = 1.0 - s[j]
                 new = rest_buf[0]
                 if new == old:
                     continue
-                if count_moved == moved.shape[0]:
-                    grown_moved = np.empty(2 * count_moved, np.int64)
-                    grown_moved[:count_moved] = moved
-                    moved = grown_moved
+                rest[j] = new
                 moved[count_moved] = j
+                moved_rest[count_moved] = old
                 ratios[count_moved - step_start] = new / old  # old > 0: 0 cannot move
                 count_moved += 1
             for c in range(step_start, count_moved):
@@ -341,10 +397,7 @@ if numba is not None:
                 ratio = ratios[c - step_start]
                 begin = e_ptr[j]
                 width = np.int64(e_ptr[j + 1] - begin)
-                if pos + width > log_value.shape[0]:
-                    grown = np.empty(max(pos + width, 2 * log_value.shape[0]), s.dtype)
-                    grown[:pos] = log_value[:pos]
-                    log_value = grown
+                log_value = _grown(log_value, pos, pos + width)
                 entry = log_value[pos:pos + width]
                 for e in range(width):
                     u = local.e_tgt[begin + np.uint64(e)]
@@ -353,33 +406,36 @@ if numba is not None:
                     weighted_miss[u] = value * ratio
                 pos += width
             moved_end[t] = count_moved - row_start
-        return moved, count_moved, log_value, pos, weighted_miss, assigned
+        return ((moved, moved_rest, nonzero, nonzero_p, log_value),
+                (count_moved, count_nonzero, pos, assigned), weighted_miss)
 
     @_jit_sums
     def _backward_kernel(e_ptr: Any, e_tgt: Any, target_of: Any, m: int, t_ptr: Any,
                          t_el: Any, weights: Any, penalty: Any, lam2: float, tau: float,
-                         hard: bool, rests: Any, probs: Any, choice: Any, moved: Any,
-                         moved_end: Any, log_value: Any, final_miss: Any, grad: Any,
+                         hard: bool, final_rest: Any, first: Any, choice: Any, moved: Any,
+                         moved_rest: Any, moved_end: Any, nonzero: Any, nonzero_p: Any,
+                         nonzero_end: Any, log_value: Any, final_miss: Any, grad: Any,
                          grouped: bool, groups: Any, n_groups: int, rooms: Any,
                          dvals: Any) -> Any:
         """One row's backward, in the forward's local target ids (``e_tgt``; the row's
-        first ``m`` ids, ``target_of`` the layout's target of each)."""
-        k, n = rests.shape
+        first ``m`` ids, ``target_of`` the layout's target of each). Each step's ``1 - s``
+        is rebuilt from the last one by undoing the moves, and its softmax spread from
+        the step's non-zero list: both dense over ``n`` and reused, so the step's random
+        reads of them stay in cache."""
+        k = choice.shape[0]
+        n = final_rest.shape[0]
+        rest = final_rest.copy()  # 1 - s before the step being undone
+        prob = np.zeros(n, final_rest.dtype)  # that step's softmax (0 off its support)
         # a P and dP side by side in the working dtype (miss[u, 0], miss[u, 1]): the
         # vector-Jacobian product reads both at random targets, its main cost, and a pair
         # shares one cache line (float64 pairs, or a step tag, cost more).
-        miss = np.zeros((m, 2), rests.dtype)
+        miss = np.zeros((m, 2), final_rest.dtype)
         miss[:, 0] = final_miss[:m]
         gs = grad.copy()  # the cotangent of s after the step being undone
         gw = np.zeros(n, np.float64)
         dz = np.zeros(n, np.float64)
         # V_t = coordinates in the softmax support of some step before t: the only ones
-        # whose cotangent is read again. first[j] = the first step with p_j > 0.
-        first = np.full(n, k, np.int64)
-        for t in range(k):
-            for j in range(n):
-                if first[j] == k and probs[t, j] > 0:
-                    first[j] = t
+        # whose cotangent is read again (first[j]: the first step with p_j > 0, k if none).
         # The coordinates by first step, ties by index (a counting sort), and |V_t| =
         # reach[t], the number first supported before t.
         reach = np.zeros(k + 2, np.int64)
@@ -405,12 +461,16 @@ if numba is not None:
                 j = moved[c]
                 if c > start:
                     prefetch_row(e_ptr, e_tgt, moved[c - 1])
+                rest[j] = moved_rest[c]
                 width = np.int64(e_ptr[j + 1] - e_ptr[j])
                 pos -= width
                 entry = log_value[pos:pos + width]
                 begin = e_ptr[j]
                 for e in range(width):
                     miss[e_tgt[begin + np.uint64(e)], 0] = entry[e]
+            listed = nonzero_end[t - 1] if t > 0 else 0
+            for c in range(listed, nonzero_end[t]):
+                prob[nonzero[c]] = nonzero_p[c]
             if grouped:
                 for c in range(reach[t + 1]):
                     j = order[c]
@@ -420,27 +480,27 @@ if numba is not None:
             dot = 0.0
             for c in range(reach[t + 1]):
                 j = order[c]
-                if probs[t, j] > 0:
+                if prob[j] > 0:
                     support[count] = j
                     count += 1
                     if grouped:
-                        dot += probs[t, j] * (gs[j] * rho[j] * rests[t, j])
+                        dot += prob[j] * (gs[j] * rho[j] * rest[j])
                     else:
-                        dot += probs[t, j] * (gs[j] * rests[t, j])
+                        dot += prob[j] * (gs[j] * rest[j])
             # dz = p (dq - <p, dq>) / tau with dq = gs (1 - s); dP_u = sum_{j covers u} dz_j
             for c in range(count):
                 j = support[c]
                 if c + 1 < count:
                     prefetch_row(e_ptr, e_tgt, support[c + 1])
                 if grouped:
-                    dz[j] = probs[t, j] * (gs[j] * rho[j] * rests[t, j] - dot) / tau
+                    dz[j] = prob[j] * (gs[j] * rho[j] * rest[j] - dot) / tau
                     if 0.0 <= rooms[t, j] <= 1.0:
-                        q_j = (1.0 if choice[t] == j else 0.0) if hard else probs[t, j]
+                        q_j = (1.0 if choice[t] == j else 0.0) if hard else prob[j]
                         room_grad[groups[j]] += (dz[j] * dvals[t, j]
-                                                 + gs[j] * q_j * rests[t, j])
+                                                 + gs[j] * q_j * rest[j])
                     dz[j] *= rho[j]  # dd: the gains enter the logit scaled by rho
                 else:
-                    dz[j] = probs[t, j] * (gs[j] * rests[t, j] - dot) / tau
+                    dz[j] = prob[j] * (gs[j] * rest[j] - dot) / tau
                 if dz[j] == 0.0:
                     continue
                 touched += np.int64(e_ptr[j + 1] - e_ptr[j])
@@ -453,13 +513,13 @@ if numba is not None:
                 j = order[c]
                 if c + 1 < reach[t]:
                     prefetch_row(e_ptr, e_tgt, order[c + 1])
-                rest = rests[t, j]
+                rest_j = rest[j]
                 acc = 0.0
-                if rest > 0:
+                if rest_j > 0:
                     for q in range(e_ptr[j], e_ptr[j + 1]):
                         u = e_tgt[q]
                         acc += miss[u, 1] * miss[u, 0]
-                    acc /= rest
+                    acc /= rest_j
                 else:
                     for q in range(e_ptr[j], e_ptr[j + 1]):
                         u = e_tgt[q]
@@ -469,9 +529,9 @@ if numba is not None:
                         others = weights[target]
                         for r in range(t_ptr[target], t_ptr[target + np.uint64(1)]):
                             if t_el[r] != j:
-                                others *= rests[t, t_el[r]]
+                                others *= rest[t_el[r]]
                         acc += miss[u, 1] * others
-                q_j = (1.0 if choice[t] == j else 0.0) if hard else probs[t, j]
+                q_j = (1.0 if choice[t] == j else 0.0) if hard else prob[j]
                 if grouped:
                     gs[j] = (gs[j] - gs[j] * q_j * rho[j] - acc + penalty[j] * dz[j]
                              - room_grad[groups[j]])
@@ -485,7 +545,7 @@ if numba is not None:
                     miss[u, 1] = 0.0
             for c in range(count):
                 j = support[c]
-                gw[j] -= lam2 * dz[j] * rests[t, j]
+                gw[j] -= lam2 * dz[j] * rest[j]
                 if grouped:
                     room_grad[groups[j]] = 0.0
                 if dz[j] == 0.0:
@@ -496,21 +556,27 @@ if numba is not None:
                         prefetch_row(e_ptr, e_tgt, support[c + 1])
                     for q in range(e_ptr[j], e_ptr[j + 1]):
                         miss[e_tgt[q], 1] = 0.0
+            for c in range(listed, nonzero_end[t]):
+                prob[nonzero[c]] = 0.0
         return gw
 
     @_jit
     def _forward_rows_kernel(e_ptr: Any, e_tgt: Any, weights: Any, singleton: Any,
                              penalty: Any, noise: Any, has_noise: bool, tau: float,
-                             hard: bool, tiny: float, s: Any, rests: Any, probs: Any,
-                             choice: Any, moved_end: Any, weighted_miss: Any, grouped: bool,
-                             groups: Any, capacity: Any, rooms: Any, dvals: Any) -> Any:
+                             hard: bool, tiny: float, s: Any, rest: Any, stop_p: Any,
+                             first: Any, choice: Any, moved_end: Any, nonzero_end: Any,
+                             weighted_miss: Any, grouped: bool, groups: Any, capacity: Any,
+                             rooms: Any, dvals: Any) -> Any:
         """:func:`_forward_kernel` on every row of a batch, in one call (a call from
-        Python costs more than a small row's work); the rows' logs written one after the
-        other into one buffer, which grows by doubling (no per-row copy)."""
+        Python costs more than a small row's work); the rows' tapes written one after the
+        other into one set of lists, which grow by doubling (no per-row copy)."""
         rows, n = s.shape
-        moved_ptr = np.zeros(rows + 1, np.int64)
-        log_ptr = np.zeros(rows + 1, np.int64)
+        # each row's start in moved (and moved_rest), nonzero (and nonzero_p), log_value
+        starts = np.zeros((3, rows + 1), np.int64)
         moved = np.empty(max(16, n), np.int64)
+        moved_rest = np.empty(max(16, n), s.dtype)
+        nonzero = np.empty(max(16, n), np.int64)
+        nonzero_p = np.empty(max(16, n), s.dtype)
         m = weights.shape[0]
         max_width = 0
         for j in range(n):
@@ -523,42 +589,48 @@ if numba is not None:
                       np.empty(m, e_tgt.dtype), np.empty(m, s.dtype), np.zeros(n, np.bool_),
                       np.empty(max_width, np.int64))
         row_targets = np.zeros(rows, np.int64)
-        assigned = 0
         # Room for two passes of entries up front: a regrowth copies the whole log (B3's
         # instance logs 1.26 passes per row; pages never written cost nothing).
         log_value = np.empty(max(64, 2 * e_tgt.shape[0]), s.dtype)
-        count_moved = 0
-        pos = 0
+        lists = (moved, moved_rest, nonzero, nonzero_p, log_value)
+        ends = (0, 0, 0, 0)  # moved, nonzero, log entries, local ids assigned
         for r in range(rows):
             row_noise = noise[r] if has_noise else noise[0]
-            moved, count_moved, log_value, pos, miss, assigned = _forward_kernel(
+            lists, ends, miss = _forward_kernel(
                 e_ptr, e_tgt, weights, singleton, penalty[r], row_noise, has_noise, tau,
-                hard, tiny, s[r], rests[r], probs[r], choice[r], moved_end[r], grouped,
-                groups, capacity, rooms[r], dvals[r], moved, count_moved, log_value, pos,
-                local, assigned)
+                hard, tiny, s[r], rest[r], stop_p[r], first[r], choice[r], moved_end[r],
+                nonzero_end[r], grouped, groups, capacity, rooms[r], dvals[r], lists, ends,
+                local)
+            assigned = ends[3]
             weighted_miss[r, :assigned] = miss[:assigned]
             row_targets[r] = assigned
-            moved_ptr[r + 1] = count_moved
-            log_ptr[r + 1] = pos
-        return moved[:count_moved], moved_ptr, log_value[:pos], log_ptr, local, row_targets
+            starts[0, r + 1] = ends[0]
+            starts[1, r + 1] = ends[1]
+            starts[2, r + 1] = ends[2]
+        moved, moved_rest, nonzero, nonzero_p, log_value = lists
+        return (moved[:ends[0]], moved_rest[:ends[0]], nonzero[:ends[1]], nonzero_p[:ends[1]],
+                log_value[:ends[2]], starts, local, row_targets)
 
     @_jit
     def _backward_rows_kernel(e_ptr: Any, e_tgt: Any, target_of: Any, row_targets: Any,
                               t_ptr: Any, t_el: Any, weights: Any,
-                              penalty: Any, lam2: float, tau: float, hard: bool, rests: Any,
-                              probs: Any, choice: Any, moved: Any, moved_ptr: Any,
-                              moved_end: Any, log_value: Any, log_ptr: Any, final_miss: Any,
+                              penalty: Any, lam2: float, tau: float, hard: bool,
+                              final_rest: Any, first: Any, choice: Any, moved: Any,
+                              moved_rest: Any, moved_end: Any, nonzero: Any, nonzero_p: Any,
+                              nonzero_end: Any, log_value: Any, starts: Any, final_miss: Any,
                               grad: Any, grouped: bool, groups: Any, n_groups: int,
                               rooms: Any, dvals: Any) -> Any:
         """:func:`_backward_kernel` on every row of a batch, in one call."""
         gw = np.empty(grad.shape, np.float64)
         for r in range(grad.shape[0]):
+            mv = slice(starts[0, r], starts[0, r + 1])
+            nz = slice(starts[1, r], starts[1, r + 1])
             gw[r] = _backward_kernel(
                 e_ptr, e_tgt, target_of, row_targets[r], t_ptr, t_el, weights, penalty[r],
-                lam2, tau, hard, rests[r],
-                probs[r], choice[r], moved[moved_ptr[r]:moved_ptr[r + 1]], moved_end[r],
-                log_value[log_ptr[r]:log_ptr[r + 1]], final_miss[r], grad[r], grouped, groups,
-                n_groups, rooms[r], dvals[r])
+                lam2, tau, hard, final_rest[r], first[r], choice[r], moved[mv],
+                moved_rest[mv], moved_end[r], nonzero[nz], nonzero_p[nz], nonzero_end[r],
+                log_value[starts[2, r]:starts[2, r + 1]], final_miss[r], grad[r], grouped,
+                groups, n_groups, rooms[r], dvals[r])
         return gw
 
 
@@ -583,10 +655,12 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     np_dtype = np.float32 if dtype == torch.float32 else np.float64
     penalty = (2.0 * lam) * w.detach().to(torch.float64).numpy()
     s = np.zeros((rows, n), np_dtype)
-    rests = np.empty((rows, k, n), np_dtype)
-    probs = np.zeros((rows, k, n + 1), np_dtype)
+    rest = np.ones((rows, n), np_dtype)  # 1 - s
+    first = np.full((rows, n), k, np.int64)
+    stop_p = np.empty((rows, k), np_dtype)
     choice = np.empty((rows, k), np.int64)
     moved_end = np.empty((rows, k), np.int64)
+    nonzero_end = np.empty((rows, k), np.int64)
     miss = np.empty((rows, layout.weights.shape[0]), np_dtype)
     noise_np = (np.zeros((1, 0, 0)) if noise is None
                 else noise.detach().to(torch.float64).reshape(rows, k, n + 1).numpy())
@@ -596,12 +670,15 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     per_step = (rows, k, n) if grouped else (rows, 0, 0)
     rooms = np.zeros(per_step, np_dtype)
     dvals = np.zeros(per_step, np_dtype)
-    moved, moved_ptr, log_value, log_ptr, local, row_targets = _forward_rows_kernel(
+    (moved, moved_rest, nonzero, nonzero_p, log_value, starts, local,
+     row_targets) = _forward_rows_kernel(
         layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, penalty, noise_np,
-        noise is not None, float(tau), bool(hard), tiny, s, rests, probs, choice, moved_end,
-        miss, grouped, given.groups, given.capacity.astype(np_dtype), rooms, dvals)
-    tape = FusedTape(rests, probs, choice, moved, moved_ptr, moved_end, log_value, log_ptr,
-                     miss, local.e_tgt, local.target_of, row_targets, rooms, dvals, partition)
+        noise is not None, float(tau), bool(hard), tiny, s, rest, stop_p, first, choice,
+        moved_end, nonzero_end, miss, grouped, given.groups, given.capacity.astype(np_dtype),
+        rooms, dvals)
+    tape = FusedTape(rest, first, choice, stop_p, moved, moved_rest, moved_end, nonzero,
+                     nonzero_p, nonzero_end, log_value, starts, miss, local.e_tgt,
+                     local.target_of, row_targets, rooms, dvals, partition)
     return torch.from_numpy(s), tape
 
 
@@ -615,8 +692,9 @@ def fused_backward(layout: CoverageLayout, w: torch.Tensor, lam: float, tau: flo
     gw = _backward_rows_kernel(
         layout.e_ptr, tape.local_tgt, tape.target_of, tape.row_targets, layout.t_ptr,
         layout.t_el, layout.weights, penalty,
-        2.0 * lam, float(tau), bool(hard), tape.rests, tape.probs, tape.choice,
-        tape.moved, tape.moved_ptr, tape.moved_end, tape.log_value, tape.log_ptr,
-        tape.weighted_miss, grad.detach().to(torch.float64).contiguous().numpy(), grouped,
-        partition.groups, partition.size, tape.rooms, tape.dvals)
+        2.0 * lam, float(tau), bool(hard), tape.rest, tape.first, tape.choice, tape.moved,
+        tape.moved_rest, tape.moved_end, tape.nonzero, tape.nonzero_p, tape.nonzero_end,
+        tape.log_value, tape.starts, tape.weighted_miss,
+        grad.detach().to(torch.float64).contiguous().numpy(), grouped, partition.groups,
+        partition.size, tape.rooms, tape.dvals)
     return torch.from_numpy(gw).to(w.dtype)

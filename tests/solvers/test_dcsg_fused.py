@@ -159,7 +159,7 @@ def test_lazy_bound_keeps_every_normal_probability(dtype):
     tiny = torch.finfo(dtype).tiny
     skipped = 0
     for t in range(problem.budget):
-        rest = torch.from_numpy(tape.rests[0, t]).double()
+        rest = torch.from_numpy(tape.rests(0)[t]).double()
         gains = f.gains(1 - rest)
         logits = torch.cat([gains - 2 * problem.lam * w.double() * rest,
                             torch.zeros(1, dtype=F64)]) / tau
@@ -167,7 +167,7 @@ def test_lazy_bound_keeps_every_normal_probability(dtype):
         expo = torch.where(expo < tiny, 0.0, expo)
         p = expo / expo.sum()
         p = torch.where(p < tiny, 0.0, p)
-        got = torch.from_numpy(tape.probs[0, t]).double()
+        got = torch.from_numpy(tape.probs(0)[t]).double()
         assert torch.equal(got > 0, p > 0), t
         # float32: a P is kept in float32, so logits carry ~1e-6 x gains / tau of error
         rtol = 1e-9 if dtype == F64 else 1e-3
