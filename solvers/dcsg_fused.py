@@ -263,6 +263,7 @@ if numba is not None:
         # The undo log: per step, the coordinates whose factor moved (in order), and for
         # each the values of a P over its entries before it moved them.
         row_start = count_moved
+        step_start = count_moved  # where the last step's moved coordinates start
         row_nonzero = count_nonzero
         rest_buf = np.empty(1, s.dtype)  # rounds 1 - s to the working dtype
         for t in range(k):
@@ -281,8 +282,12 @@ if numba is not None:
                 for j in range(n):
                     logits[j] = (rho[j] * (gains[j] - penalty[j] * rest[j])
                                  + noise[t, j]) / tau
-            else:
+            elif t == 0 or grouped:
                 for j in range(n):
+                    logits[j] = rho[j] * (gains[j] - penalty[j] * rest[j]) / tau
+            else:  # only the moved factors changed a logit since the last step
+                for c in range(step_start, count_moved):
+                    j = moved[c]
                     logits[j] = rho[j] * (gains[j] - penalty[j] * rest[j]) / tau
             best = -np.inf
             top = -1
