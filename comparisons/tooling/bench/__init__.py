@@ -22,8 +22,10 @@ and the one timing harness :mod:`.harness`: building the instance and the solver
 apart from solving; every case gets a warm-up call, then the cases of one measurement run
 in interleaved rounds (so a change in machine load hits them alike) and each figure is
 the median over the rounds. Costs and decisions are float32 (the training pipeline's
-dtype), torch runs one intra-op thread, and the machine's load average is recorded with
-the results: other processes inflate absolute times (ratios less so). ``--tiny`` runs
+dtype), torch runs one intra-op thread, glibc's heap thresholds are fixed for the run
+(:mod:`.allocator`: a heap trim would otherwise charge one case for another's freed
+temporaries), and the machine's load average is recorded with the results: other
+processes inflate absolute times (ratios less so). ``--tiny`` runs
 every benchmark at tiny sizes in a few seconds (a CI smoke test, not a measurement).
 
 Outputs: ``bench.json`` (every figure, the targets and the provenance,
@@ -41,6 +43,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from comparisons.tooling.bench.allocator import steady_heap
 from comparisons.tooling.bench.b1 import B1
 from comparisons.tooling.bench.b2 import B2
 from comparisons.tooling.bench.b3 import B3, memory_probe
@@ -93,6 +96,7 @@ def run_benchmarks(out: str | Path = "runs/bench", tiny: bool = False,
         meta = provenance(tiny, command or "diffsub bench" + (" --tiny" if tiny else "")
                            + ("" if only is None else " --only " + ",".join(names)))
         meta["load_start"] = _load()
+        meta["heap"] = steady_heap()
         results: dict[str, Any] = {}
         for name in names:
             echo(BENCHMARKS[name].heading)

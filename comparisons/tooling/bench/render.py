@@ -205,6 +205,18 @@ def _scaled(value: float | None, factor: float) -> float | None:
     return None if value is None else value * factor
 
 
+def _heap_line(heap: dict[str, Any] | None) -> list[str]:
+    """The run's allocator setting (:mod:`.allocator`), as a paragraph."""
+    if not heap:
+        return []
+    if "trim_threshold_bytes" not in heap:
+        return [f"Heap: {heap['allocator']} ({heap.get('why', 'thresholds not fixed')}).", ""]
+    return [f"Heap: {heap['allocator']} with fixed thresholds (mmap from "
+            f"{heap['mmap_threshold_bytes'] >> 20} MiB, trim past "
+            f"{heap['trim_threshold_bytes'] >> 20} MiB free), so no case pays for a heap "
+            f"trim after another's temporaries.", ""]
+
+
 def render_markdown(report: dict[str, Any], figures: dict[str, str] | None = None) -> str:
     """The report as a Markdown page (the benchmarks, their targets, the provenance).
 
@@ -221,7 +233,7 @@ def render_markdown(report: dict[str, Any], figures: dict[str, str] | None = Non
              "",
              f"Load average when the run started and ended: {fmt(meta.get('load_start'))} and "
              f"{fmt(meta.get('load_end'))} on {meta['cpu_count']} cores; other processes "
-             f"inflate absolute times.", ""]
+             f"inflate absolute times.", "", *_heap_line(meta.get("heap"))]
     for name, result in report["benchmarks"].items():
         lines += [f"## {result['title']}", ""]
         if "skipped" in result:

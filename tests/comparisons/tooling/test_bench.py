@@ -45,7 +45,7 @@ ALL = ["B1", "B2", "B3", "B4", "B5", "B6", "B7"]
 def check_report(report: dict, names: list[str]) -> None:
     meta = report["meta"]
     for key in ("command", "tiny", "date", "platform", "cpu_count", "torch_threads", "python",
-                "packages", "git_commit", "dtype", "load_start", "load_end"):
+                "packages", "git_commit", "dtype", "load_start", "load_end", "heap"):
         assert key in meta, key
     assert meta["tiny"] is True and meta["dtype"] == "float32"
     assert list(report["benchmarks"]) == names
