@@ -57,7 +57,7 @@ try:
 except ImportError:  # pragma: no cover - numba is a dependency; the torch path remains
     numba = None
 
-__all__ = ["FusedTape", "Partition", "available", "fused_backward", "fused_forward"]
+__all__ = ["FusedTape", "Local", "Partition", "available", "fused_backward", "fused_forward"]
 
 DTYPES = (torch.float32, torch.float64)
 
@@ -95,6 +95,7 @@ class FusedTape:
     # The forward's local target ids (see _forward_rows_kernel), valid on the rows it read:
     local_tgt: np.ndarray  # (nnz,) like CoverageLayout.e_tgt, each entry's local id
     target_of: np.ndarray  # (m',) the layout's target of each local id
+    row_end: np.ndarray  # (n,) int64: one past the largest local id in each row read
     row_targets: np.ndarray  # (R,) int64: the ids assigned by the end of each row
     # With groups (else (R, 0, 0)): each step's room c_r - sum_{i in r} s_i per element,
     # and the unscaled gain d = gains - 2 lam w (1 - s) on the step's support.
@@ -156,6 +157,7 @@ class Local(NamedTuple):
     target_of: np.ndarray  # (m',)
     weights: np.ndarray  # (m',) working dtype
     mapped: np.ndarray  # (n,) bool: the rows written in local ids
+    row_end: np.ndarray  # (n,) int64: one past the largest id in each mapped row
     fresh: np.ndarray  # (longest row,) int64 scratch: a row's positions without an id
 
 
@@ -203,6 +205,10 @@ if numba is not None:
             local.target_of[v] = u
             local.weights[v] = weights[u]
             weighted_miss[v] = local.weights[v]
+        largest = -1
+        for e in range(width):
+            largest = max(largest, np.int64(row[e]))
+        local.row_end[j] = largest + 1
         local.mapped[j] = True
         return assigned + count
 
@@ -231,14 +237,14 @@ if numba is not None:
                         noise: Any, has_noise: bool, tau: float, hard: bool, tiny: float,
                         s: Any, rest: Any, stop_p: Any, first: Any, choice: Any,
                         moved_end: Any, nonzero_end: Any, grouped: bool, groups: Any,
-                        capacity: Any, rooms: Any, dvals: Any, lists: Any, ends: Any,
-                        local: Local) -> Any:
+                        capacity: Any, rooms: Any, dvals: Any, weighted_miss: Any,
+                        lists: Any, ends: Any, local: Local) -> Any:
         """One row's ``k`` steps from ``s = 0`` (``rest = 1 - s`` kept beside it); its
         tape appended to the batch's ``lists`` (``moved``, ``moved_rest``, ``nonzero``,
         ``nonzero_p``, ``log_value``, each doubled when full) after their ``ends``, its
         rows given local target ids as it first reads them (``local``; ``ends[3]`` ids so
-        far). Returns the lists (new ones if they grew), their ends and ``a P`` after the
-        last step (by local id)."""
+        far); ``a P`` by local id in ``weighted_miss``. Returns the lists (new ones if they
+        grew) and their ends."""
         moved, moved_rest, nonzero, nonzero_p, log_value = lists
         count_moved, count_nonzero, pos, assigned = ends
         n = s.shape[0]
@@ -253,7 +259,6 @@ if numba is not None:
         move_buf = np.empty(1, s.dtype)  # rounds rho (1 - s) to the working dtype
         # a_u P_u (P = 1 at s = 0) in the working dtype, as the torch path keeps P: the
         # gathers' random reads cost by footprint (float32 halves it).
-        weighted_miss = np.empty(weights.shape[0], s.dtype)  # by local id
         weighted_miss[:assigned] = local.weights[:assigned]
         gains = singleton.copy()  # upper bounds; exact where re-evaluated
         logits = np.empty(n, np.float64)  # bounded logits (exact where re-evaluated)
@@ -412,10 +417,11 @@ if numba is not None:
                 pos += width
             moved_end[t] = count_moved - row_start
         return ((moved, moved_rest, nonzero, nonzero_p, log_value),
-                (count_moved, count_nonzero, pos, assigned), weighted_miss)
+                (count_moved, count_nonzero, pos, assigned))
 
     @_jit_sums
-    def _backward_kernel(e_ptr: Any, e_tgt: Any, target_of: Any, m: int, t_ptr: Any,
+    def _backward_kernel(e_ptr: Any, e_tgt: Any, target_of: Any, row_end: Any, m: int,
+                         t_ptr: Any,
                          t_el: Any, weights: Any, penalty: Any, lam2: float, tau: float,
                          hard: bool, final_rest: Any, first: Any, choice: Any, moved: Any,
                          moved_rest: Any, moved_end: Any, nonzero: Any, nonzero_p: Any,
@@ -423,7 +429,8 @@ if numba is not None:
                          grouped: bool, groups: Any, n_groups: int, rooms: Any,
                          dvals: Any) -> Any:
         """One row's backward, in the forward's local target ids (``e_tgt``; the row's
-        first ``m`` ids, ``target_of`` the layout's target of each). Each step's ``1 - s``
+        first ``m`` ids, ``target_of`` the layout's target of each, ``row_end`` one past
+        each row's largest). Each step's ``1 - s``
         is rebuilt from the last one by undoing the moves, and its softmax spread from
         the step's non-zero list: both dense over ``n`` and reused, so the step's random
         reads of them stay in cache."""
@@ -434,8 +441,10 @@ if numba is not None:
         # a P and dP side by side in the working dtype (miss[u, 0], miss[u, 1]): the
         # vector-Jacobian product reads both at random targets, its main cost, and a pair
         # shares one cache line (float64 pairs, or a step tag, cost more).
-        miss = np.zeros((m, 2), final_rest.dtype)
-        miss[:, 0] = final_miss[:m]
+        miss = np.empty((m, 2), final_rest.dtype)
+        for u in range(m):
+            miss[u, 0] = final_miss[u]
+            miss[u, 1] = 0.0
         gs = grad.copy()  # the cotangent of s after the step being undone
         gw = np.zeros(n, np.float64)
         dz = np.zeros(n, np.float64)
@@ -482,6 +491,7 @@ if numba is not None:
                     rho[j] = min(max(rooms[t, j], 0.0), 1.0)
             count = 0
             touched = 0  # entries of dP the scatter wrote
+            written = 0  # one past the largest id among them (the hot rows' ids are low)
             dot = 0.0
             for c in range(reach[t + 1]):
                 j = order[c]
@@ -509,6 +519,7 @@ if numba is not None:
                 if dz[j] == 0.0:
                     continue
                 touched += np.int64(e_ptr[j + 1] - e_ptr[j])
+                written = max(written, row_end[j])
                 step = dz[j]  # hoisted: stores into miss might alias dz for all numba knows
                 for q in range(e_ptr[j], e_ptr[j + 1]):
                     miss[e_tgt[q], 1] += step
@@ -542,11 +553,12 @@ if numba is not None:
                              - room_grad[groups[j]])
                 else:
                     gs[j] = gs[j] - gs[j] * q_j - acc + penalty[j] * dz[j]
-            # dP back to 0: one sequential sweep when the scatter's random writes would
-            # cost more (a random write costs about _SWEEP_PER_ENTRY sequential ones).
-            sweep = touched * _SWEEP_PER_ENTRY > m
+            # dP back to 0: one sequential sweep over the ids written when the scatter's
+            # random writes would cost more (a random write costs about _SWEEP_PER_ENTRY
+            # sequential ones).
+            sweep = touched * _SWEEP_PER_ENTRY > written
             if sweep:
-                for u in range(m):
+                for u in range(written):
                     miss[u, 1] = 0.0
             for c in range(count):
                 j = support[c]
@@ -592,7 +604,7 @@ if numba is not None:
         # order). The batch's rows share one numbering.
         local = Local(np.empty_like(e_tgt), np.full(m, m, e_tgt.dtype),
                       np.empty(m, e_tgt.dtype), np.empty(m, s.dtype), np.zeros(n, np.bool_),
-                      np.empty(max_width, np.int64))
+                      np.zeros(n, np.int64), np.empty(max_width, np.int64))
         row_targets = np.zeros(rows, np.int64)
         # Room for two passes of entries up front: a regrowth copies the whole log (B3's
         # instance logs 1.26 passes per row; pages never written cost nothing).
@@ -601,14 +613,12 @@ if numba is not None:
         ends = (0, 0, 0, 0)  # moved, nonzero, log entries, local ids assigned
         for r in range(rows):
             row_noise = noise[r] if has_noise else noise[0]
-            lists, ends, miss = _forward_kernel(
+            lists, ends = _forward_kernel(
                 e_ptr, e_tgt, weights, singleton, penalty[r], row_noise, has_noise, tau,
                 hard, tiny, s[r], rest[r], stop_p[r], first[r], choice[r], moved_end[r],
-                nonzero_end[r], grouped, groups, capacity, rooms[r], dvals[r], lists, ends,
-                local)
-            assigned = ends[3]
-            weighted_miss[r, :assigned] = miss[:assigned]
-            row_targets[r] = assigned
+                nonzero_end[r], grouped, groups, capacity, rooms[r], dvals[r],
+                weighted_miss[r], lists, ends, local)
+            row_targets[r] = ends[3]
             starts[0, r + 1] = ends[0]
             starts[1, r + 1] = ends[1]
             starts[2, r + 1] = ends[2]
@@ -617,8 +627,8 @@ if numba is not None:
                 log_value[:ends[2]], starts, local, row_targets)
 
     @_jit
-    def _backward_rows_kernel(e_ptr: Any, e_tgt: Any, target_of: Any, row_targets: Any,
-                              t_ptr: Any, t_el: Any, weights: Any,
+    def _backward_rows_kernel(e_ptr: Any, e_tgt: Any, target_of: Any, row_end: Any,
+                              row_targets: Any, t_ptr: Any, t_el: Any, weights: Any,
                               penalty: Any, lam2: float, tau: float, hard: bool,
                               final_rest: Any, first: Any, choice: Any, moved: Any,
                               moved_rest: Any, moved_end: Any, nonzero: Any, nonzero_p: Any,
@@ -631,7 +641,8 @@ if numba is not None:
             mv = slice(starts[0, r], starts[0, r + 1])
             nz = slice(starts[1, r], starts[1, r + 1])
             gw[r] = _backward_kernel(
-                e_ptr, e_tgt, target_of, row_targets[r], t_ptr, t_el, weights, penalty[r],
+                e_ptr, e_tgt, target_of, row_end, row_targets[r], t_ptr, t_el, weights,
+                penalty[r],
                 lam2, tau, hard, final_rest[r], first[r], choice[r], moved[mv],
                 moved_rest[mv], moved_end[r], nonzero[nz], nonzero_p[nz], nonzero_end[r],
                 log_value[starts[2, r]:starts[2, r + 1]], final_miss[r], grad[r], grouped,
@@ -683,7 +694,7 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
         rooms, dvals)
     tape = FusedTape(rest, first, choice, stop_p, moved, moved_rest, moved_end, nonzero,
                      nonzero_p, nonzero_end, log_value, starts, miss, local.e_tgt,
-                     local.target_of, row_targets, rooms, dvals, partition)
+                     local.target_of, local.row_end, row_targets, rooms, dvals, partition)
     return torch.from_numpy(s), tape
 
 
@@ -695,7 +706,8 @@ def fused_backward(layout: CoverageLayout, w: torch.Tensor, lam: float, tau: flo
     partition = tape.partition or _NO_GROUPS
     penalty = (2.0 * lam) * w.detach().to(torch.float64).numpy()
     gw = _backward_rows_kernel(
-        layout.e_ptr, tape.local_tgt, tape.target_of, tape.row_targets, layout.t_ptr,
+        layout.e_ptr, tape.local_tgt, tape.target_of, tape.row_end, tape.row_targets,
+        layout.t_ptr,
         layout.t_el, layout.weights, penalty,
         2.0 * lam, float(tau), bool(hard), tape.rest, tape.first, tape.choice, tape.moved,
         tape.moved_rest, tape.moved_end, tape.nonzero, tape.nonzero_p, tape.nonzero_end,
