@@ -475,7 +475,24 @@ class _DCSGFunction(torch.autograd.Function):
             with torch.no_grad(), single_threaded_below(w.numel() // w.shape[-1] * f.entries,
                                                         w.device, f.tuning):
                 gw = ctx.engine.backward(ctx.problem, w, grad, ctx.tape, ctx.tau, ctx.hard)
+        _check_finite_gradient(gw, grad, ctx.problem.budget, ctx.tau, ctx.hard)
         return gw, None, None, None, None, None
+
+
+def _check_finite_gradient(gw: torch.Tensor, grad: torch.Tensor, k: int, tau: float,
+                           hard: bool) -> None:
+    """Raise where the vector-Jacobian product left the dtype's range although the
+    incoming cotangent is finite: its chain of ``k`` steps multiplies by up to about
+    ``gains / tau`` per step (B3's instance in float64, ``hard=True``: 1e25 at ``k = 20``,
+    1e70 at ``k = 50``), and in float32 that overflows to inf, then NaN, silently."""
+    if bool(torch.isfinite(gw).all()) or not bool(torch.isfinite(grad).all()):
+        return
+    limit = torch.finfo(gw.dtype).max
+    raise FloatingPointError(
+        f"dcsg: the gradient with respect to w overflowed {gw.dtype} (entries past "
+        f"{limit:.1e}) over k = {k} steps at tau = {tau}{' with hard=True' if hard else ''}: "
+        f"use float64 costs, a larger tau, fewer steps"
+        f"{' or hard=False (the straight-through chain grows fastest)' if hard else ''}")
 
 
 def fused_planned(f: Any, rows: int, steps: int) -> bool:

@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 import torch
 from dcsg_checks import (
     _check_fused_against_unroll,
@@ -223,6 +224,28 @@ def test_finite_outputs_and_gradients_down_to_tiny_tau(tau: float) -> None:
         grad, = torch.autograd.grad(-problem.relaxed(x, W).sum(), W)
         assert torch.isfinite(grad).all()
         assert (x >= 0).all() and (x <= 1 + 1e-9).all() and (x.sum(-1) <= problem.k + 1e-9).all()
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_an_overflowing_gradient_is_an_error_not_nan(fused: bool) -> None:
+    # Flat gains (every element covers 30 of 3000 targets) keep each step's softmax wide,
+    # so the straight-through chain over 50 steps grows to about 5e40 in float64: past
+    # float32's range, where it used to come back as NaN in every coordinate.
+    rng = np.random.default_rng(1)
+    n, m, per = 300, 3000, 30
+    cols = np.stack([rng.choice(m, per, replace=False) for _ in range(n)])
+    incidence = sp.csr_array((np.ones(n * per), (np.repeat(np.arange(n), per),
+                                                 cols.ravel())), shape=(n, m))
+    problem = Problem(WeightedCoverage(incidence, rng.uniform(0, 1, m)), k=50, lam=1.0)
+    w = torch.from_numpy(rng.uniform(0, 0.5, n))
+    probe = torch.from_numpy(rng.standard_normal(n))
+    solver = make("dcsg", problem, tau=0.1, hard=True, noise=False, fused=fused)
+    leaf = w.detach().requires_grad_()
+    (solver(leaf) * probe).sum().backward()
+    assert torch.isfinite(leaf.grad).all() and leaf.grad.abs().max() > 1e39
+    leaf = w.float().requires_grad_()
+    with pytest.raises(FloatingPointError, match=r"overflowed torch\.float32.*hard=False"):
+        (solver(leaf) * probe.float()).sum().backward()
 
 
 def test_gumbel_noise_finite_at_exact_zero_and_one() -> None:
