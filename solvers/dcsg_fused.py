@@ -213,6 +213,14 @@ if numba is not None:
         return assigned + count
 
     @_jit
+    def _penalty(costs: Any, lam2: float) -> Any:
+        """``2 lam w`` in float64 for one row of costs (as torch's float64 product)."""
+        out = np.empty(costs.shape[0], np.float64)
+        for j in range(costs.shape[0]):
+            out[j] = lam2 * np.float64(costs[j])
+        return out
+
+    @_jit
     def _grown(buffer: Any, used: int, need: int) -> Any:
         """``buffer`` with room for ``need`` entries: itself, or a copy of its first
         ``used`` entries into one at least twice as long."""
@@ -249,6 +257,8 @@ if numba is not None:
         count_moved, count_nonzero, pos, assigned = ends
         n = s.shape[0]
         k = choice.shape[0]
+        rest[:] = 1.0
+        first[:] = k
         cut = math.log(tiny)
         # Groups: rho_j = clip(c_r - sum_{i in r} s_i, 0, 1) scales each logit and move
         # (1 without groups, which leaves every product exact). rho >= 0, so a bound on
@@ -445,7 +455,7 @@ if numba is not None:
         for u in range(m):
             miss[u, 0] = final_miss[u]
             miss[u, 1] = 0.0
-        gs = grad.copy()  # the cotangent of s after the step being undone
+        gs = grad.astype(np.float64)  # the cotangent of s after the step being undone
         gw = np.zeros(n, np.float64)
         dz = np.zeros(n, np.float64)
         # V_t = coordinates in the softmax support of some step before t: the only ones
@@ -579,7 +589,7 @@ if numba is not None:
 
     @_jit
     def _forward_rows_kernel(e_ptr: Any, e_tgt: Any, weights: Any, singleton: Any,
-                             penalty: Any, noise: Any, has_noise: bool, tau: float,
+                             costs: Any, lam2: float, noise: Any, has_noise: bool, tau: float,
                              hard: bool, tiny: float, s: Any, rest: Any, stop_p: Any,
                              first: Any, choice: Any, moved_end: Any, nonzero_end: Any,
                              weighted_miss: Any, grouped: bool, groups: Any, capacity: Any,
@@ -614,7 +624,8 @@ if numba is not None:
         for r in range(rows):
             row_noise = noise[r] if has_noise else noise[0]
             lists, ends = _forward_kernel(
-                e_ptr, e_tgt, weights, singleton, penalty[r], row_noise, has_noise, tau,
+                e_ptr, e_tgt, weights, singleton, _penalty(costs[r], lam2), row_noise,
+                has_noise, tau,
                 hard, tiny, s[r], rest[r], stop_p[r], first[r], choice[r], moved_end[r],
                 nonzero_end[r], grouped, groups, capacity, rooms[r], dvals[r],
                 weighted_miss[r], lists, ends, local)
@@ -624,12 +635,13 @@ if numba is not None:
             starts[2, r + 1] = ends[2]
         moved, moved_rest, nonzero, nonzero_p, log_value = lists
         return (moved[:ends[0]], moved_rest[:ends[0]], nonzero[:ends[1]], nonzero_p[:ends[1]],
-                log_value[:ends[2]], starts, local, row_targets)
+                log_value[:ends[2]], starts, local.e_tgt, local.target_of, local.row_end,
+                row_targets)
 
     @_jit
     def _backward_rows_kernel(e_ptr: Any, e_tgt: Any, target_of: Any, row_end: Any,
                               row_targets: Any, t_ptr: Any, t_el: Any, weights: Any,
-                              penalty: Any, lam2: float, tau: float, hard: bool,
+                              costs: Any, lam2: float, tau: float, hard: bool,
                               final_rest: Any, first: Any, choice: Any, moved: Any,
                               moved_rest: Any, moved_end: Any, nonzero: Any, nonzero_p: Any,
                               nonzero_end: Any, log_value: Any, starts: Any, final_miss: Any,
@@ -642,7 +654,7 @@ if numba is not None:
             nz = slice(starts[1, r], starts[1, r + 1])
             gw[r] = _backward_kernel(
                 e_ptr, e_tgt, target_of, row_end, row_targets[r], t_ptr, t_el, weights,
-                penalty[r],
+                _penalty(costs[r], lam2),
                 lam2, tau, hard, final_rest[r], first[r], choice[r], moved[mv],
                 moved_rest[mv], moved_end[r], nonzero[nz], nonzero_p[nz], nonzero_end[r],
                 log_value[starts[2, r]:starts[2, r + 1]], final_miss[r], grad[r], grouped,
@@ -669,10 +681,10 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     rows, n = w.shape
     dtype = w.dtype
     np_dtype = np.float32 if dtype == torch.float32 else np.float64
-    penalty = (2.0 * lam) * w.detach().to(torch.float64).numpy()
+    costs = w.detach().contiguous().numpy()
     s = np.zeros((rows, n), np_dtype)
-    rest = np.ones((rows, n), np_dtype)  # 1 - s
-    first = np.full((rows, n), k, np.int64)
+    rest = np.empty((rows, n), np_dtype)  # 1 - s
+    first = np.empty((rows, n), np.int64)
     stop_p = np.empty((rows, k), np_dtype)
     choice = np.empty((rows, k), np.int64)
     moved_end = np.empty((rows, k), np.int64)
@@ -686,15 +698,16 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     per_step = (rows, k, n) if grouped else (rows, 0, 0)
     rooms = np.zeros(per_step, np_dtype)
     dvals = np.zeros(per_step, np_dtype)
-    (moved, moved_rest, nonzero, nonzero_p, log_value, starts, local,
+    (moved, moved_rest, nonzero, nonzero_p, log_value, starts, local_tgt, target_of, row_end,
      row_targets) = _forward_rows_kernel(
-        layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, penalty, noise_np,
+        layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, costs, 2.0 * lam,
+        noise_np,
         noise is not None, float(tau), bool(hard), tiny, s, rest, stop_p, first, choice,
         moved_end, nonzero_end, miss, grouped, given.groups, given.capacity.astype(np_dtype),
         rooms, dvals)
     tape = FusedTape(rest, first, choice, stop_p, moved, moved_rest, moved_end, nonzero,
-                     nonzero_p, nonzero_end, log_value, starts, miss, local.e_tgt,
-                     local.target_of, local.row_end, row_targets, rooms, dvals, partition)
+                     nonzero_p, nonzero_end, log_value, starts, miss, local_tgt, target_of,
+                     row_end, row_targets, rooms, dvals, partition)
     return torch.from_numpy(s), tape
 
 
@@ -704,14 +717,11 @@ def fused_backward(layout: CoverageLayout, w: torch.Tensor, lam: float, tau: flo
     ``grad`` of their ``s_k`` (the groups, if any, are the tape's)."""
     grouped = tape.partition is not None
     partition = tape.partition or _NO_GROUPS
-    penalty = (2.0 * lam) * w.detach().to(torch.float64).numpy()
     gw = _backward_rows_kernel(
         layout.e_ptr, tape.local_tgt, tape.target_of, tape.row_end, tape.row_targets,
-        layout.t_ptr,
-        layout.t_el, layout.weights, penalty,
+        layout.t_ptr, layout.t_el, layout.weights, w.detach().contiguous().numpy(),
         2.0 * lam, float(tau), bool(hard), tape.rest, tape.first, tape.choice, tape.moved,
         tape.moved_rest, tape.moved_end, tape.nonzero, tape.nonzero_p, tape.nonzero_end,
-        tape.log_value, tape.starts, tape.weighted_miss,
-        grad.detach().to(torch.float64).contiguous().numpy(), grouped, partition.groups,
-        partition.size, tape.rooms, tape.dvals)
+        tape.log_value, tape.starts, tape.weighted_miss, grad.detach().contiguous().numpy(),
+        grouped, partition.groups, partition.size, tape.rooms, tape.dvals)
     return torch.from_numpy(gw).to(w.dtype)
