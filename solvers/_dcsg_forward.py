@@ -1,0 +1,355 @@
+"""The forward of the compiled D-CSG kernels (:mod:`solvers.dcsg_fused`): one row's ``k``
+steps (:func:`_forward_kernel`) and a batch of rows in one call
+(:func:`_forward_rows_kernel`), which record the tape the backward
+(:mod:`solvers._dcsg_backward`) reads, and the local target ids (:class:`Local`) both use.
+
+The mechanisms (moved factors updated in place with an undo log, the lazy bound, local
+ids) and the reference are described in :mod:`solvers.dcsg_fused`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from solvers._prefetch import prefetch_row
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency; the torch path remains
+    numba = None
+
+__all__ = ["Local"]
+
+
+class Local(NamedTuple):
+    """A batch's local target ids, assigned in the order its rows first read targets:
+    ``e_tgt`` the layout's rows in them (valid where ``mapped``), ``local_of`` each
+    target's id (``m'`` while it has none), ``target_of`` the inverse, ``weights`` the
+    ``a_u`` by id in the working dtype."""
+
+    e_tgt: np.ndarray  # (nnz,) like CoverageLayout.e_tgt
+    local_of: np.ndarray  # (m',)
+    target_of: np.ndarray  # (m',)
+    weights: np.ndarray  # (m',) working dtype
+    mapped: np.ndarray  # (n,) bool: the rows written in local ids
+    row_end: np.ndarray  # (n,) int64: one past the largest id in each mapped row
+    fresh: np.ndarray  # (longest row,) int64 scratch: a row's positions without an id
+
+
+if numba is not None:
+    _jit = numba.njit(cache=True, nogil=True)
+    # Sums may be reordered (vectorized gathers); nothing else is relaxed.
+    _jit_sums = numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+
+    @_jit_sums
+    def _gain(j: int, e_ptr: Any, e_tgt: Any, weighted_miss: Any) -> float:
+        acc = 0.0
+        for q in range(e_ptr[j], e_ptr[j + 1]):
+            acc += weighted_miss[e_tgt[q]]
+        return acc
+
+    @_jit
+    def _localize(j: int, e_ptr: Any, e_tgt: Any, weights: Any, local: Local,
+                  weighted_miss: Any, assigned: int) -> int:
+        """Row ``j`` in local target ids, written to ``local.e_tgt``: a target seen for
+        the first time gets the next free id, and its ``a_u`` (in the working dtype) goes
+        to ``local.weights`` and ``weighted_miss``. Returns the number of ids assigned."""
+        unset = local.local_of.shape[0]  # no local id reaches m'
+        begin = e_ptr[j]
+        width = np.int64(e_ptr[j + 1] - begin)
+        row = local.e_tgt[begin:begin + width]
+        fresh = local.fresh
+        # Branch-free: gather the ids, list the positions without one (a row's targets
+        # are distinct, so none repeats), then number those in row order.
+        count = 0
+        for e in range(width):
+            v = local.local_of[e_tgt[begin + np.uint64(e)]]
+            row[e] = v
+            fresh[count] = e
+            count += v == unset
+        for c in range(count):
+            e = fresh[c]
+            u = e_tgt[begin + np.uint64(e)]
+            v = assigned + c
+            row[e] = v
+            local.local_of[u] = v
+            local.target_of[v] = u
+            local.weights[v] = weights[u]
+            weighted_miss[v] = local.weights[v]
+        largest = -1
+        for e in range(width):
+            largest = max(largest, np.int64(row[e]))
+        local.row_end[j] = largest + 1
+        local.mapped[j] = True
+        return assigned + count
+
+    @_jit
+    def _penalty(costs: Any, lam2: float) -> Any:
+        """``2 lam w`` in float64 for one row of costs (as torch's float64 product)."""
+        out = np.empty(costs.shape[0], np.float64)
+        for j in range(costs.shape[0]):
+            out[j] = lam2 * np.float64(costs[j])
+        return out
+
+    @_jit
+    def _grown(buffer: Any, used: int, need: int) -> Any:
+        """``buffer`` with room for ``need`` entries: itself, or a copy of its first
+        ``used`` entries into one at least twice as long."""
+        if need <= buffer.shape[0]:
+            return buffer
+        out = np.empty(max(need, 2 * buffer.shape[0]), buffer.dtype)
+        out[:used] = buffer[:used]
+        return out
+
+    @_jit
+    def _logit(gain: float, penalty: float, rest: float, rho: float, noise: Any,
+               has_noise: bool, t: int, j: int, tau: float) -> float:
+        """``(rho_j (gain - 2 lam w_j (1 - s_j)) + G_tj) / tau`` (``rho_j = 1`` without
+        groups: the product is exact, so the logit is bitwise the ungrouped one)."""
+        z = rho * (gain - penalty * rest)
+        if has_noise:
+            z += noise[t, j]
+        return z / tau
+
+    @_jit
+    def _forward_kernel(e_ptr: Any, e_tgt: Any, weights: Any, singleton: Any, penalty: Any,
+                        noise: Any, has_noise: bool, tau: float, hard: bool, tiny: float,
+                        s: Any, rest: Any, stop_p: Any, first: Any, choice: Any,
+                        moved_end: Any, nonzero_end: Any, grouped: bool, groups: Any,
+                        capacity: Any, rooms: Any, dvals: Any, weighted_miss: Any,
+                        lists: Any, ends: Any, local: Local) -> Any:
+        """One row's ``k`` steps from ``s = 0`` (``rest = 1 - s`` kept beside it); its
+        tape appended to the batch's ``lists`` (``moved``, ``moved_rest``, ``nonzero``,
+        ``nonzero_p``, ``log_value``, each doubled when full) after their ``ends``, its
+        rows given local target ids as it first reads them (``local``; ``ends[3]`` ids so
+        far); ``a P`` by local id in ``weighted_miss``. Returns the lists (new ones if they
+        grew) and their ends."""
+        moved, moved_rest, nonzero, nonzero_p, log_value = lists
+        count_moved, count_nonzero, pos, assigned = ends
+        n = s.shape[0]
+        k = choice.shape[0]
+        rest[:] = 1.0
+        first[:] = k
+        cut = math.log(tiny)
+        # Groups: rho_j = clip(c_r - sum_{i in r} s_i, 0, 1) scales each logit and move
+        # (1 without groups, which leaves every product exact). rho >= 0, so a bound on
+        # the gain still bounds the logit. Sums and rooms in the working dtype, as torch.
+        rho = np.ones(n, np.float64)
+        group_sum = np.zeros(capacity.shape[0], s.dtype)
+        room_buf = np.empty(1, s.dtype)
+        move_buf = np.empty(1, s.dtype)  # rounds rho (1 - s) to the working dtype
+        # a_u P_u (P = 1 at s = 0) in the working dtype, as the torch path keeps P: the
+        # gathers' random reads cost by footprint (float32 halves it).
+        weighted_miss[:assigned] = local.weights[:assigned]
+        gains = singleton.copy()  # upper bounds; exact where re-evaluated
+        logits = np.empty(n, np.float64)  # bounded logits (exact where re-evaluated)
+        candidates = np.empty(n, np.int64)
+        expo = np.empty(n, np.float64)
+        ratios = np.empty(n, np.float64)  # (1 - s') / (1 - s) of a step's moved factors
+        # The undo log: per step, the coordinates whose factor moved (in order), and for
+        # each the values of a P over its entries before it moved them.
+        row_start = count_moved
+        step_start = count_moved  # where the last step's moved coordinates start
+        row_nonzero = count_nonzero
+        rest_buf = np.empty(1, s.dtype)  # rounds 1 - s to the working dtype
+        for t in range(k):
+            if grouped:
+                group_sum[:] = 0.0
+                for j in range(n):
+                    group_sum[groups[j]] += s[j]
+                for j in range(n):
+                    room_buf[0] = capacity[groups[j]] - group_sum[groups[j]]
+                    rooms[t, j] = room_buf[0]
+                    rho[j] = min(max(room_buf[0], 0.0), 1.0)
+            stop = noise[t, n] / tau if has_noise else 0.0
+            # Two plain loops, not one: the first vectorizes (the argmax's carried index
+            # would keep a fused loop scalar), the same values in the same order.
+            if has_noise:  # _logit written out: a call in the loop keeps it scalar
+                for j in range(n):
+                    logits[j] = (rho[j] * (gains[j] - penalty[j] * rest[j])
+                                 + noise[t, j]) / tau
+            elif t == 0 or grouped:
+                for j in range(n):
+                    logits[j] = rho[j] * (gains[j] - penalty[j] * rest[j]) / tau
+            else:  # only the moved factors changed a logit since the last step
+                for c in range(step_start, count_moved):
+                    j = moved[c]
+                    logits[j] = rho[j] * (gains[j] - penalty[j] * rest[j]) / tau
+            best = -np.inf
+            top = -1
+            for j in range(n):
+                if logits[j] > best:
+                    best = logits[j]
+                    top = j
+            # An exact logit bounds the maximum from below; every bound under it by more
+            # than -cut has p = 0, and the remaining ones are re-evaluated.
+            high = stop
+            if top >= 0:
+                if not local.mapped[top]:
+                    assigned = _localize(top, e_ptr, e_tgt, weights, local, weighted_miss,
+                                         assigned)
+                gains[top] = _gain(top, e_ptr, local.e_tgt, weighted_miss)
+                logits[top] = _logit(gains[top], penalty[top], rest[top], rho[top], noise,
+                                     has_noise, t, top, tau)
+                high = max(high, logits[top])
+            count = 0
+            for j in range(n):  # branch-free: most coordinates fail the test
+                candidates[count] = j
+                count += logits[j] - high >= cut
+            # Re-evaluate them, the bound checked again against the raised maximum: the
+            # skipped ones (p = 0 too) leave the list.
+            kept = 0
+            for c in range(count):
+                j = candidates[c]
+                # The next row's index lines while this one is summed, if its bound passes
+                # now (high only rises: one that fails now is skipped).
+                if c + 1 < count and logits[candidates[c + 1]] - high >= cut:
+                    ahead = candidates[c + 1]
+                    prefetch_row(e_ptr, local.e_tgt if local.mapped[ahead] else e_tgt, ahead)
+                if logits[j] - high < cut:
+                    continue
+                if j != top:
+                    if not local.mapped[j]:
+                        assigned = _localize(j, e_ptr, e_tgt, weights, local, weighted_miss,
+                                             assigned)
+                    gains[j] = _gain(j, e_ptr, local.e_tgt, weighted_miss)
+                    logits[j] = _logit(gains[j], penalty[j], rest[j], rho[j], noise,
+                                       has_noise, t, j, tau)
+                    high = max(high, logits[j])
+                candidates[kept] = j
+                kept += 1
+            count = kept
+            # The softmax over the candidates and the stop logit; the rest are 0.
+            total = math.exp(stop - high)
+            for c in range(count):
+                d = logits[candidates[c]] - high
+                e = math.exp(d) if d >= cut else 0.0
+                expo[c] = e if e >= tiny else 0.0
+                total += expo[c]
+            p_stop = math.exp(stop - high) / total
+            stop_p[t] = p_stop if p_stop >= tiny else 0.0
+            best_p = stop_p[t]
+            choice[t] = n
+            # The non-zero probabilities, listed in index order (rounded to the working
+            # dtype in the list, as the torch path keeps them).
+            nonzero = _grown(nonzero, count_nonzero, count_nonzero + count)
+            nonzero_p = _grown(nonzero_p, count_nonzero, count_nonzero + count)
+            step_nonzero = count_nonzero
+            support = 0
+            for c in range(count):
+                j = candidates[c]
+                p = expo[c] / total
+                if p < tiny:
+                    continue
+                nonzero[count_nonzero] = j
+                nonzero_p[count_nonzero] = p
+                p_j = nonzero_p[count_nonzero]
+                count_nonzero += 1
+                if first[j] == k:
+                    first[j] = t
+                if grouped:  # the unscaled gain, for the backward's derivative in rho
+                    dvals[t, j] = gains[j] - penalty[j] * rest[j]
+                # argmax with torch's ties (the lowest index; the stop logit is last)
+                if p_j > best_p or (p_j == best_p and choice[t] == n):
+                    best_p = p_j
+                    choice[t] = j
+                candidates[support] = j
+                support += 1
+            nonzero_end[t] = count_nonzero - row_nonzero
+            if hard:
+                support = 0
+                if choice[t] < n:
+                    candidates[0] = choice[t]
+                    support = 1
+            # s' = s + q (1 - s); the factors that moved are listed first (with their
+            # ratios), then update a P over their targets in that order.
+            step_start = count_moved
+            moved = _grown(moved, count_moved, count_moved + support)
+            moved_rest = _grown(moved_rest, count_moved, count_moved + support)
+            for c in range(support):
+                j = candidates[c]
+                old = rest[j]
+                q = 1.0 if hard else nonzero_p[step_nonzero + c]
+                move_buf[0] = rho[j] * old
+                s[j] = s[j] + q * move_buf[0]
+                rest_buf[0] = 1.0 - s[j]
+                new = rest_buf[0]
+                if new == old:
+                    continue
+                rest[j] = new
+                moved[count_moved] = j
+                moved_rest[count_moved] = old
+                ratios[count_moved - step_start] = new / old  # old > 0: 0 cannot move
+                count_moved += 1
+            for c in range(step_start, count_moved):
+                j = moved[c]
+                if c + 1 < count_moved:  # every moved row was evaluated: it is local
+                    prefetch_row(e_ptr, local.e_tgt, moved[c + 1])
+                ratio = ratios[c - step_start]
+                begin = e_ptr[j]
+                width = np.int64(e_ptr[j + 1] - begin)
+                log_value = _grown(log_value, pos, pos + width)
+                entry = log_value[pos:pos + width]
+                for e in range(width):
+                    u = local.e_tgt[begin + np.uint64(e)]
+                    value = weighted_miss[u]  # one load: the log may alias it for all numba knows
+                    entry[e] = value
+                    weighted_miss[u] = value * ratio
+                pos += width
+            moved_end[t] = count_moved - row_start
+        return ((moved, moved_rest, nonzero, nonzero_p, log_value),
+                (count_moved, count_nonzero, pos, assigned))
+
+    @_jit
+    def _forward_rows_kernel(e_ptr: Any, e_tgt: Any, weights: Any, singleton: Any,
+                             costs: Any, lam2: float, noise: Any, has_noise: bool, tau: float,
+                             hard: bool, tiny: float, s: Any, rest: Any, stop_p: Any,
+                             first: Any, choice: Any, moved_end: Any, nonzero_end: Any,
+                             weighted_miss: Any, grouped: bool, groups: Any, capacity: Any,
+                             rooms: Any, dvals: Any) -> Any:
+        """:func:`_forward_kernel` on every row of a batch, in one call (a call from
+        Python costs more than a small row's work); the rows' tapes written one after the
+        other into one set of lists, which grow by doubling (no per-row copy)."""
+        rows, n = s.shape
+        # each row's start in moved (and moved_rest), nonzero (and nonzero_p), log_value
+        starts = np.zeros((3, rows + 1), np.int64)
+        moved = np.empty(max(16, n), np.int64)
+        moved_rest = np.empty(max(16, n), s.dtype)
+        nonzero = np.empty(max(16, n), np.int64)
+        nonzero_p = np.empty(max(16, n), s.dtype)
+        m = weights.shape[0]
+        max_width = 0
+        for j in range(n):
+            max_width = max(max_width, np.int64(e_ptr[j + 1] - e_ptr[j]))
+        # Local target ids in the order the rows first read them: the targets of the rows
+        # a call evaluates (its few high-gain ones) sit together, so their a P and dP share
+        # cache lines (ids are labels: every sum runs over the same entries in the same
+        # order). The batch's rows share one numbering.
+        local = Local(np.empty_like(e_tgt), np.full(m, m, e_tgt.dtype),
+                      np.empty(m, e_tgt.dtype), np.empty(m, s.dtype), np.zeros(n, np.bool_),
+                      np.zeros(n, np.int64), np.empty(max_width, np.int64))
+        row_targets = np.zeros(rows, np.int64)
+        # Room for two passes of entries up front: a regrowth copies the whole log (B3's
+        # instance logs 1.26 passes per row; pages never written cost nothing).
+        log_value = np.empty(max(64, 2 * e_tgt.shape[0]), s.dtype)
+        lists = (moved, moved_rest, nonzero, nonzero_p, log_value)
+        ends = (0, 0, 0, 0)  # moved, nonzero, log entries, local ids assigned
+        for r in range(rows):
+            row_noise = noise[r] if has_noise else noise[0]
+            lists, ends = _forward_kernel(
+                e_ptr, e_tgt, weights, singleton, _penalty(costs[r], lam2), row_noise,
+                has_noise, tau,
+                hard, tiny, s[r], rest[r], stop_p[r], first[r], choice[r], moved_end[r],
+                nonzero_end[r], grouped, groups, capacity, rooms[r], dvals[r],
+                weighted_miss[r], lists, ends, local)
+            row_targets[r] = ends[3]
+            starts[0, r + 1] = ends[0]
+            starts[1, r + 1] = ends[1]
+            starts[2, r + 1] = ends[2]
+        moved, moved_rest, nonzero, nonzero_p, log_value = lists
+        return (moved[:ends[0]], moved_rest[:ends[0]], nonzero[:ends[1]], nonzero_p[:ends[1]],
+                log_value[:ends[2]], starts, local.e_tgt, local.target_of, local.row_end,
+                row_targets)
