@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 __all__ = [
+    "all_finite",
     "as_mask",
     "as_point",
     "as_trusted_point",
@@ -49,9 +50,19 @@ def _check_last_dim(t: torch.Tensor, n: int, name: str) -> None:
         )
 
 
+def all_finite(t: torch.Tensor) -> bool:
+    """Whether every entry of the floating tensor ``t`` is finite. On CPU (outside
+    autograd, in a dtype numpy holds) through numpy: a torch reduction and its read-back
+    cost a small call about 10 us, numpy's about 4."""
+    if (t.device.type == "cpu" and t.layout == torch.strided and not t.requires_grad
+            and t.dtype != torch.bfloat16):
+        return bool(np.isfinite(t.numpy()).all())
+    return bool(torch.isfinite(t).all())
+
+
 def check_finite(t: torch.Tensor, name: str) -> None:
     """Raise ``ValueError`` if ``t`` holds NaN or infinity."""
-    if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+    if t.is_floating_point() and not all_finite(t):
         raise ValueError(f"{name}: must be finite, found NaN or infinity")
 
 

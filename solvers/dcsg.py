@@ -58,7 +58,7 @@ import torch
 
 from relax.denormals import flush_denormals
 from relax.threads import single_threaded_below
-from relax.validation import check_real
+from relax.validation import all_finite, check_real
 from solvers import dcsg_fused
 from solvers.base import Solver
 from solvers.problem import Problem
@@ -479,21 +479,13 @@ class _DCSGFunction(torch.autograd.Function):
         return gw, None, None, None, None, None
 
 
-def _all_finite(x: torch.Tensor) -> bool:
-    """Whether every entry of ``x`` is finite (through numpy on CPU: a torch reduction and
-    its read-back cost a B1 backward about 10 us)."""
-    if x.device.type == "cpu" and not x.requires_grad:
-        return bool(np.isfinite(x.numpy()).all())
-    return bool(torch.isfinite(x).all())
-
-
 def _check_finite_gradient(gw: torch.Tensor, grad: torch.Tensor, k: int, tau: float,
                            hard: bool) -> None:
     """Raise where the vector-Jacobian product left the dtype's range although the
     incoming cotangent is finite: its chain of ``k`` steps multiplies by up to about
     ``gains / tau`` per step (B3's instance in float64, ``hard=True``: 1e25 at ``k = 20``,
     1e70 at ``k = 50``), and in float32 that overflows to inf, then NaN, silently."""
-    if _all_finite(gw) or not _all_finite(grad):
+    if all_finite(gw) or not all_finite(grad):
         return
     limit = torch.finfo(gw.dtype).max
     raise FloatingPointError(
