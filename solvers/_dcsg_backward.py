@@ -24,10 +24,7 @@ __all__: list[str] = []
 _SWEEP_PER_ENTRY = 6
 
 if numba is not None:
-    from solvers._dcsg_forward import _penalty
-
-    # Sums may be reordered (vectorized gathers); nothing else is relaxed.
-    _jit_sums = numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+    from solvers._dcsg_forward import _jit, _jit_sums, _penalty
 
     @_jit_sums
     def _backward_kernel(e_ptr: Any, e_tgt: Any, target_of: Any, row_end: Any, m: int,
@@ -187,7 +184,7 @@ if numba is not None:
                 prob[nonzero[c]] = 0.0
         return gw
 
-    @numba.njit(cache=True, nogil=True)
+    @_jit
     def _backward_rows_kernel(e_ptr: Any, e_tgt: Any, target_of: Any, row_end: Any,
                               row_targets: Any, t_ptr: Any, t_el: Any, weights: Any,
                               costs: Any, lam2: float, tau: float, hard: bool,
