@@ -188,6 +188,9 @@ if numba is not None:
             # than -cut has p = 0, and the remaining ones are re-evaluated.
             high = stop
             if top >= 0:
+                # Evaluated as in the loop below, written out twice: as one helper (numba
+                # inline="always") the forward ran 1.34-1.47x slower on B3 and the flat
+                # instances.
                 if not local.mapped[top]:
                     assigned = _localize(top, e_ptr, e_tgt, weights, local, weighted_miss,
                                          assigned)
