@@ -1,14 +1,18 @@
-"""One intra-op thread for small problems.
+"""Intra-op threads for a solver call: as many as other processes leave free.
 
 torch splits a CPU op over its intra-op threads (OpenMP) once the op is large enough, and
-every split ends at a barrier. On a small problem the barriers cost more than the split
-saves, and when another process keeps a core busy, a descheduled thread stalls each
-barrier for a time slice (bench B7: beside one busy process the default count runs
-D-CSG's torch path 2-5x slower than on an idle machine, one thread about as fast). So the
-solvers run their calls with one intra-op thread while the work of one step, rows x
-``f.entries``, lies between :data:`TORCH_GRAIN_SIZE` and ``tuning.threads_min_entries``,
-and with the caller's setting above it, where the split pays on an idle machine (B7
-measures both counts on either side).
+every split ends at a barrier. When another process keeps a core busy, a thread that
+loses its core stalls each barrier for a time slice (bench B7: beside one busy process,
+one thread per core runs D-CSG's torch path several times slower than on an idle
+machine), while on an idle machine the split pays at every size B7 measures. Changing
+the count costs too: it wakes libgomp's idle workers, which spin for milliseconds (B7's
+busy column; ``OMP_WAIT_POLICY=PASSIVE`` avoids it). So a call whose step touches at least
+``max(TORCH_GRAIN_SIZE, tuning.threads_min_entries)`` entries (rows x ``f.entries``)
+runs with the caller's count, or with the cores other processes leave free right now
+when those are fewer (:func:`relax.cpu_load.free_cores`: the kernel's runnable count
+less this process's own running threads). Smaller calls split nothing and are left alone.
+Where the load cannot be read (no ``/proc``) a call runs with one thread below
+``tuning.threads_unprobed_entries`` and with the caller's count from it on.
 
 The thread count is process-wide state (``torch.set_num_threads``): it is restored after
 the call, and two calls from different Python threads may see each other's setting for
@@ -23,34 +27,43 @@ from collections.abc import Iterator
 
 import torch
 
+from relax import cpu_load
 from relax.tuning import TUNING, Tuning
 
-__all__ = ["TORCH_GRAIN_SIZE", "single_threaded_below", "threads_for"]
+__all__ = ["TORCH_GRAIN_SIZE", "planned_threads", "threads_for"]
 
 
 # torch's at::internal::GRAIN_SIZE: an op over fewer elements never splits, so a call
-# that small needs no change of setting (which costs microseconds per call).
+# that small needs no plan (reading the load and changing the setting cost microseconds).
 TORCH_GRAIN_SIZE = 32768
 
 
-def threads_for(entries: int, tuning: Tuning = TUNING) -> int | None:
+def threads_for(entries: int, tuning: Tuning = TUNING, caller: int | None = None
+                ) -> int | None:
     """The intra-op thread count a call with ``entries`` entries of work per step runs
-    with: 1 from :data:`TORCH_GRAIN_SIZE` to ``tuning.threads_min_entries``, ``None``
-    (the caller's) outside (below it torch runs one thread anyway)."""
-    return 1 if TORCH_GRAIN_SIZE <= entries < tuning.threads_min_entries else None
+    with, ``None`` for the caller's (``caller``, default ``torch.get_num_threads()``):
+    the free cores where fewer than the caller's count, from the planning cut-off on."""
+    if entries < max(TORCH_GRAIN_SIZE, tuning.threads_min_entries):
+        return None
+    free = cpu_load.free_cores()
+    if free is None:  # no reading of the load: the fixed cut-off
+        return 1 if entries < tuning.threads_unprobed_entries else None
+    count = torch.get_num_threads() if caller is None else caller
+    return free if free < count else None
 
 
 @contextlib.contextmanager
-def single_threaded_below(entries: int, device: torch.device | str = "cpu",
-                          tuning: Tuning = TUNING) -> Iterator[None]:
-    """Run the block with one intra-op thread where :func:`threads_for` says so (CPU
-    only; the caller's count is restored after it)."""
+def planned_threads(entries: int, device: torch.device | str = "cpu",
+                    tuning: Tuning = TUNING) -> Iterator[None]:
+    """Run the block with :func:`threads_for`'s count (CPU only; the caller's count is
+    restored after it)."""
     before = torch.get_num_threads()
-    if (torch.device(device).type != "cpu" or before == 1
-            or threads_for(entries, tuning) is None):
+    count = (None if torch.device(device).type != "cpu" or before == 1
+             else threads_for(entries, tuning, before))
+    if count is None:
         yield
         return
-    torch.set_num_threads(1)
+    torch.set_num_threads(count)
     try:
         yield
     finally:

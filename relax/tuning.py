@@ -93,9 +93,14 @@ class Tuning:
         "sparse products of at least this many columns on CPU go through embedding_bag, "
         "narrower ones through torch's CSR kernel")
     threads_min_entries: int = _cutoff(
+        1 << 15, "B7 threads",
+        "solver calls whose step touches at least this many entries (rows x f.entries, "
+        "and torch's grain size) run with the cores other processes leave free where "
+        "fewer than the caller's thread count (relax.threads)")
+    threads_unprobed_entries: int = _cutoff(
         1 << 22, "B7 threads",
-        "solver calls run with one intra-op thread while rows x f.entries is below this, "
-        "with the caller's thread count from it on (relax.threads)")
+        "where the load cannot be read (no /proc), solver calls run with one intra-op "
+        "thread while rows x f.entries is below this, with the caller's count from it on")
     bucket_merge_padding: int = _cutoff(
         2048, "B2 dcsg (probabilistic)",
         "neighbouring buckets of the leave-one-out trees merge when that pads at most this "

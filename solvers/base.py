@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from relax.base import NotSupportedError
-from relax.threads import single_threaded_below
+from relax.threads import planned_threads
 from solvers.options import NoOptions, make_generator, parse_options
 from solvers.problem import Problem
 
@@ -72,14 +72,14 @@ class Solver(nn.Module):
         work = w.float() if torch.finfo(w.dtype).bits < 32 else w
         if torch.get_num_threads() == 1 or w.device.type != "cpu":  # nothing to plan
             return self._solve(work).to(w.dtype)
-        with single_threaded_below(self.work_per_step(w), w.device, self.problem.f.tuning):
+        with planned_threads(self.work_per_step(w), w.device, self.problem.f.tuning):
             x = self._solve(work)
         return x.to(w.dtype)
 
     def work_per_step(self, w: torch.Tensor) -> int:
-        """The entries one step of a call on ``w`` touches, rows x ``f.entries``: below
-        ``tuning.threads_min_entries`` the call runs with one intra-op thread
-        (:mod:`relax.threads`)."""
+        """The entries one step of a call on ``w`` touches, rows x ``f.entries``: from
+        ``tuning.threads_min_entries`` on the call runs with the cores other processes
+        leave free where fewer than the caller's thread count (:mod:`relax.threads`)."""
         return w.numel() // w.shape[-1] * self.problem.f.entries
 
     def _solve(self, w: torch.Tensor) -> torch.Tensor:

@@ -57,7 +57,7 @@ import numpy as np
 import torch
 
 from relax.denormals import flush_denormals
-from relax.threads import single_threaded_below
+from relax.threads import planned_threads
 from relax.validation import all_finite, check_real
 from solvers import dcsg_fused
 from solvers.base import Solver
@@ -472,8 +472,8 @@ class _DCSGFunction(torch.autograd.Function):
             gw = _replayed_backward(ctx.problem, w, ctx.tau, ctx.hard, ctx.noise, grad)
         else:
             f = ctx.problem.f
-            with torch.no_grad(), single_threaded_below(w.numel() // w.shape[-1] * f.entries,
-                                                        w.device, f.tuning):
+            with torch.no_grad(), planned_threads(w.numel() // w.shape[-1] * f.entries,
+                                                 w.device, f.tuning):
                 gw = ctx.engine.backward(ctx.problem, w, grad, ctx.tape, ctx.tau, ctx.hard)
         _check_finite_gradient(gw, grad, ctx.problem.budget, ctx.tau, ctx.hard)
         return gw, None, None, None, None, None

@@ -1,20 +1,24 @@
-"""B7, threads: D-CSG's torch path with one intra-op thread and with one per core, on an
-idle machine and beside one busy process, at sizes either side of
-``relax.tuning.threads_min_entries`` (:mod:`relax.threads`).
+"""B7, threads: D-CSG's torch path with one intra-op thread, with one per core, and with
+the count :mod:`relax.threads` plans, on an idle machine and beside one busy process.
 
-Each point is one weighted-coverage function and batch, timed forward + backward with
+Each point is one weighted-coverage function and batch, timed forward + backward (the
+solver's own backward, fed a random cotangent: ``x.backward(probe)``) with
 ``fused=False`` (the batched torch ops that intra-op threads split; the compiled kernels
-are serial). "all threads" runs ``os.cpu_count()`` threads with the thread policy off
-(the function's ``threads_min_entries`` at 0), "1 thread" one thread. The busy process is
-a Python busy loop started with the benchmark and paused (``SIGSTOP``) except while a
-"busy" case runs, so the idle cases run on an idle machine in the same rounds. The row
-reports which count the policy plans (``threads_for``), each case's time, the planned
-count's time beside the busy process over its idle time, and the idle time of the other
-count over the planned one's.
+are serial). "1 thread" and "all threads" (``os.cpu_count()``) run with the thread policy
+off (the function's ``threads_min_entries`` past every point); "planned" runs with the
+policy on at the caller's count of ``os.cpu_count()`` threads, so its time includes the
+load reading and the count it picked. The busy process is a Python busy loop started with
+the benchmark and paused (``SIGSTOP``) except while a "busy" case runs, so the idle cases
+run on an idle machine in the same rounds; the kept load reading is dropped
+(:func:`relax.cpu_load.forget`) whenever the neighbour starts or stops. A row reports the
+counts the policy planned in either condition (the most frequent over the rounds), each
+case's time, the planned time beside the busy process over its idle time, and the faster
+fixed count's time over the planned one's in either condition.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import os
@@ -40,11 +44,11 @@ from comparisons.tooling.bench.definition import (
 from comparisons.tooling.bench.harness import (
     DTYPE,
     TINY,
+    Phases,
     Run,
     Sizes,
     clock,
     random_incidence,
-    timed_forward_backward,
 )
 
 K = 10
@@ -53,8 +57,15 @@ POINTS = [(1_000, 10_000, 50_000, 1), (10_000, 100_000, 1_000_000, 1),
           (1_000, 10_000, 50_000, 64), (3_000, 30_000, 300_000, 16),
           (10_000, 100_000, 1_000_000, 8), (1_000, 10_000, 100_000, 256)]
 TINY_POINTS = [(100, 1_000, 5_000, 1), (100, 1_000, 5_000, 8)]
-COUNTS = {"1 thread": 1, "all threads": None}  # None: os.cpu_count()
+COUNTS = {"1 thread": 1, "all threads": None, "planned": None}  # None: os.cpu_count()
+FIXED = ("1 thread", "all threads")  # the counts run with the policy off
 CONDITIONS = ("idle", "busy")
+OFF = 1 << 62  # threads_min_entries past every point: the policy plans nothing
+# Before each case's clock starts: the busy loop is running, and OpenMP workers that the
+# last case left spinning (libgomp spins milliseconds after a parallel region, a third
+# runnable thread beside the busy loop) have gone to sleep, so no case inherits the
+# previous one's threads.
+SETTLE = 0.02
 
 
 class _Busy:
@@ -64,8 +75,15 @@ class _Busy:
 
     @classmethod
     def signal(cls, sig: int) -> None:
+        from relax import cpu_load
+
         if cls.process is not None:
             cls.process.send_signal(sig)
+            if sig == signal.SIGSTOP:
+                # a runnable process stops only once it next runs (on a loaded machine,
+                # milliseconds later): wait for it, or the next idle case shares a core
+                os.waitpid(cls.process.pid, os.WUNTRACED)
+        cpu_load.forget()  # the next plan reads the load as it is now
 
 
 @contextlib.contextmanager
@@ -73,8 +91,8 @@ def _session() -> Iterator[dict[str, Any]]:
     if not hasattr(signal, "SIGSTOP") or (os.cpu_count() or 1) < 2:
         raise Skipped("needs POSIX signals and at least two cores")
     process = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-    process.send_signal(signal.SIGSTOP)
     _Busy.process = process
+    _Busy.signal(signal.SIGSTOP)
     try:
         yield {"cores": os.cpu_count()}
     finally:
@@ -88,11 +106,13 @@ class Point:
     problem: Any
     w: torch.Tensor
     probe: torch.Tensor
+    # per condition, the count the policy planned in each round of the "planned" case
+    planned: dict[str, list[int]] = dataclasses.field(
+        default_factory=lambda: {d: [] for d in CONDITIONS})
 
 
 def _instances(sizes: Sizes) -> list[Instance]:
     from relax import WeightedCoverage
-    from relax.threads import threads_for
     from solvers import Problem
 
     out = []
@@ -103,12 +123,9 @@ def _instances(sizes: Sizes) -> list[Instance]:
         rng = np.random.default_rng(i)
         w = torch.from_numpy(rng.uniform(0.0, 0.5, (rows, n))).to(DTYPE)
         probe = torch.from_numpy(rng.standard_normal((rows, n))).to(DTYPE)
-        entries = rows * f.entries
-        planned = "1 thread" if threads_for(entries, f.tuning) == 1 else "all threads"
         out.append(Instance(f"n={n} nnz={f.nnz} rows={rows}",
                             Point(Problem(f, k=K, lam=1.0), w, probe), build,
-                            {"n": n, "nnz": f.nnz, "rows": rows, "entries": entries,
-                             "planned": planned}))
+                            {"n": n, "nnz": f.nnz, "rows": rows, "entries": rows * f.entries}))
     return out
 
 
@@ -116,23 +133,45 @@ def case_name(count: str, condition: str) -> str:
     return f"{count}, {condition}"
 
 
+def _solver_call(solver: Any, w: torch.Tensor, probe: torch.Tensor) -> Run:
+    """The solver's forward with gradient tracking, then its backward fed ``probe`` as
+    the cotangent (``x.backward(probe)``): only the solver's own work, which its thread
+    plan covers. A task loss around it (``(x * probe).sum()``, as elsewhere in the bench)
+    would add the caller's ops at the caller's count, which beside a busy process stall
+    for time slices whatever the solver plans."""
+    def run() -> Phases:
+        leaf = w.detach().requires_grad_()
+        start = clock()
+        x = solver(leaf)
+        mid = clock()
+        x.backward(probe)
+        return {"forward": mid - start, "backward": clock() - mid}
+    return run
+
+
 def _case(count: str, condition: str) -> Case:
     def make(point: Point) -> Run:
+        from relax.threads import threads_for
         from solvers import make as make_solver
 
         threads = COUNTS[count] or os.cpu_count() or 1
         f = point.problem.f
-        run = timed_forward_backward(make_solver("dcsg", point.problem, fused=False).eval(),
-                                     point.w, point.probe)
+        run = _solver_call(make_solver("dcsg", point.problem, fused=False).eval(),
+                           point.w, point.probe)
+        entries = point.w.shape[0] * f.entries
 
         def timed() -> dict[str, float]:
             before, policy = torch.get_num_threads(), f.tuning
             torch.set_num_threads(threads)
-            f.tuning = dataclasses.replace(policy, threads_min_entries=0)  # policy off
+            if count in FIXED:
+                f.tuning = dataclasses.replace(policy, threads_min_entries=OFF)
             if condition == "busy":
                 _Busy.signal(signal.SIGCONT)
-                time.sleep(0.005)  # the busy loop is running before the clock starts
+            time.sleep(SETTLE)
             try:
+                if count == "planned":  # the reading the solver call will reuse
+                    point.planned[condition].append(
+                        threads_for(entries, f.tuning, threads) or threads)
                 return run()
             finally:
                 if condition == "busy":
@@ -146,20 +185,27 @@ def _case(count: str, condition: str) -> Case:
 CASES = {case_name(c, d): _case(c, d) for c in COUNTS for d in CONDITIONS}
 
 
+def _most_frequent(counts: list[int]) -> int | None:
+    return collections.Counter(counts).most_common(1)[0][0] if counts else None
+
+
 def _rows(measured: list[Measured]) -> list[dict[str, Any]]:
     out = []
     for m in measured:
-        planned = m.instance.fields["planned"]
-        other = next(c for c in COUNTS if c != planned)
-        out.append({**m.instance.fields,
-                    **{f"{c} {d} (s)": m.seconds(case_name(c, d))
-                       for c in COUNTS for d in CONDITIONS},
-                    "planned_busy_over_idle": m.ratio(case_name(planned, "busy"),
-                                                      case_name(planned, "idle")),
-                    "other_busy_over_idle": m.ratio(case_name(other, "busy"),
-                                                    case_name(other, "idle")),
-                    "other_over_planned_idle": m.ratio(case_name(other, "idle"),
-                                                       case_name(planned, "idle"))})
+        point = m.instance.value
+        row = {**m.instance.fields,
+               **{f"planned threads {d}": _most_frequent(point.planned[d])
+                  for d in CONDITIONS},
+               **{f"{c} {d} (s)": m.seconds(case_name(c, d))
+                  for c in COUNTS for d in CONDITIONS},
+               "planned_busy_over_idle": m.ratio(case_name("planned", "busy"),
+                                                 case_name("planned", "idle"))}
+        for d in CONDITIONS:
+            fastest = min(FIXED, key=lambda c, d=d: m.seconds(case_name(c, d)))
+            row[f"fastest_fixed_{d}"] = fastest
+            row[f"fastest_over_planned_{d}"] = m.ratio(case_name(fastest, d),
+                                                       case_name("planned", d))
+        out.append(row)
     return out
 
 
@@ -173,6 +219,7 @@ def _settings(sizes: Sizes, measured: dict[str, list[Measured]]) -> dict[str, An
     return {"solver": "dcsg (fused=False)", "k": K, "lam": 1.0,
             "timed": "forward + backward", "all threads": os.cpu_count(),
             "threads_min_entries": tuning.TUNING.threads_min_entries,
+            "threads_unprobed_entries": tuning.TUNING.threads_unprobed_entries,
             "rounds": sizes.b3_repeats}
 
 
@@ -193,12 +240,15 @@ B7 = Benchmark(
         Target("issue 21: beside one busy process, no call at the planned thread count "
                "10x slower than idle (planned busy / idle < 10 at every point)",
                _worst("planned_busy_over_idle"), lambda r: r < 10),
-        Target("idle: the planned count within 10% of the faster (other / planned >= 0.9 "
-               "at every point)", _worst("other_over_planned_idle", best=True),
+        Target("idle: the planned count within 10% of the faster fixed count (fastest / "
+               "planned >= 0.9 at every point)", _worst("fastest_over_planned_idle", best=True),
+               lambda r: r >= 0.9),
+        Target("busy: the planned count within 10% of the faster fixed count (fastest / "
+               "planned >= 0.9 at every point)", _worst("fastest_over_planned_busy", best=True),
                lambda r: r >= 0.9),
     ),
-    notes=("The busy process spins one core in pure Python; 'other' is the count the "
-           "policy did not plan. A planned busy / idle near 1 means the call kept to the "
-           "free core.",),
+    notes=("The busy process spins one core in pure Python. 'planned' is the policy at "
+           "the caller's count of one thread per core, its load reading included; the "
+           "planned threads columns are the counts it chose. A planned busy / idle near 1 "
+           "means the call kept to the free core.",),
 )
-

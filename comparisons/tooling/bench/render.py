@@ -63,14 +63,16 @@ def _tables(name: str, result: dict[str, Any]) -> list[tuple[list[str], list[lis
                    else "not supported", r["constrained_over_unconstrained"]]
                   for r in rows])]
     if name == "B7":
-        return [(["n", "nnz", "rows", "entries", "planned", "1 thread idle (ms)",
-                  "1 thread busy (ms)", "all threads idle (ms)", "all threads busy (ms)",
-                  "planned busy / idle", "other busy / idle", "other / planned, idle"],
-                 [[r["n"], r["nnz"], r["rows"], r["entries"], r["planned"],
-                   *[_scaled(r[f"{c} {d} (s)"], 1e3) for c in ("1 thread", "all threads")
-                     for d in ("idle", "busy")],
-                   r["planned_busy_over_idle"], r["other_busy_over_idle"],
-                   r["other_over_planned_idle"]] for r in rows])]
+        counts = ("1 thread", "all threads", "planned")
+        return [(["n", "nnz", "rows", "entries", "planned threads, idle / busy",
+                  *[f"{c} {d} (ms)" for c in counts for d in ("idle", "busy")],
+                  "planned busy / idle", "fastest / planned, idle",
+                  "fastest / planned, busy"],
+                 [[r["n"], r["nnz"], r["rows"], r["entries"],
+                   f"{r['planned threads idle']} / {r['planned threads busy']}",
+                   *[_scaled(r[f"{c} {d} (s)"], 1e3) for c in counts for d in ("idle", "busy")],
+                   r["planned_busy_over_idle"], r["fastest_over_planned_idle"],
+                   r["fastest_over_planned_busy"]] for r in rows])]
     if name == "B5":
         tables = [(["cut-off", "field", "n", "nnz", "rows", "planned", "kernel A (ms)",
                     "kernel B (ms)", "other / planned"],

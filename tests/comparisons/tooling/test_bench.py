@@ -36,8 +36,9 @@ ROW_KEYS = {
     "B6": {"solver", "timed", "rows_timed", "n", "robots", "routes_per_robot",
            "unconstrained_ms_per_instance", "constrained_ms_per_instance",
            "constrained_over_unconstrained", "supports_groups"},
-    "B7": {"n", "nnz", "rows", "entries", "planned", "planned_busy_over_idle",
-           "other_busy_over_idle", "other_over_planned_idle"},
+    "B7": {"n", "nnz", "rows", "entries", "planned threads idle", "planned threads busy",
+           "planned_busy_over_idle", "fastest_over_planned_idle",
+           "fastest_over_planned_busy"},
 }
 ALL = ["B1", "B2", "B3", "B4", "B5", "B6", "B7"]
 
@@ -187,22 +188,23 @@ def check_b4_submodlib(b4: dict) -> None:
 
 
 def check_b7(b7: dict) -> None:
-    """Each point: four cases, the plan read from relax.threads, the ratios theirs."""
-    from relax.threads import threads_for
-
+    """Each point: six cases, the planned counts within the cores, the ratios theirs."""
     for r in b7["rows"]:
         assert r["entries"] == r["rows"] * (r["n"] + r["nnz"])
-        assert r["planned"] == ("1 thread" if threads_for(r["entries"]) == 1
-                                else "all threads")
-        times = {(c, d): r[f"{c} {d} (s)"] for c in ("1 thread", "all threads")
+        for d in ("idle", "busy"):
+            assert 1 <= r[f"planned threads {d}"] <= os.cpu_count()
+        times = {(c, d): r[f"{c} {d} (s)"] for c in ("1 thread", "all threads", "planned")
                  for d in ("idle", "busy")}
         assert all(t > 0 for t in times.values())
-        other = "all threads" if r["planned"] == "1 thread" else "1 thread"
         assert r["planned_busy_over_idle"] == pytest.approx(
-            times[(r["planned"], "busy")] / times[(r["planned"], "idle")])
-        assert r["other_over_planned_idle"] == pytest.approx(
-            times[(other, "idle")] / times[(r["planned"], "idle")])
+            times[("planned", "busy")] / times[("planned", "idle")])
+        for d in ("idle", "busy"):
+            fastest = min(times[(c, d)] for c in ("1 thread", "all threads"))
+            assert times[(r[f"fastest_fixed_{d}"], d)] == fastest
+            assert r[f"fastest_over_planned_{d}"] == pytest.approx(
+                fastest / times[("planned", d)])
     assert b7["settings"]["all threads"] == os.cpu_count()
+    assert len(b7["targets"]) == 3
 
 
 def check_b6(b6: dict) -> None:
