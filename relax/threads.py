@@ -57,6 +57,9 @@ def planned_threads(entries: int, device: torch.device | str = "cpu",
                     tuning: Tuning = TUNING) -> Iterator[None]:
     """Run the block with :func:`threads_for`'s count (CPU only; the caller's count is
     restored after it)."""
+    if entries < TORCH_GRAIN_SIZE:  # the common small call: nothing to read or set
+        yield
+        return
     before = torch.get_num_threads()
     count = (None if torch.device(device).type != "cpu" or before == 1
              else threads_for(entries, tuning, before))

@@ -51,12 +51,15 @@ def _check_last_dim(t: torch.Tensor, n: int, name: str) -> None:
 
 
 def all_finite(t: torch.Tensor) -> bool:
-    """Whether every entry of the floating tensor ``t`` is finite. On CPU (outside
-    autograd, in a dtype numpy holds) through numpy: a torch reduction and its read-back
-    cost a small call about 10 us, numpy's about 4."""
-    if (t.device.type == "cpu" and t.layout == torch.strided and not t.requires_grad
-            and t.dtype != torch.bfloat16):
-        return bool(np.isfinite(t.numpy()).all())
+    """Whether every entry of the floating tensor ``t`` is finite. On CPU (in a dtype numpy
+    holds) through numpy, on ``t``'s storage without autograd: a torch reduction and its
+    read-back cost a small call about 10 us, numpy's about 4 (B3's 10^4 costs: 144 us
+    through torch)."""
+    if t.device.type == "cpu" and t.layout == torch.strided and t.dtype != torch.bfloat16:
+        try:
+            return bool(np.isfinite(t.detach().numpy()).all())
+        except RuntimeError:  # a conjugate or negative view numpy cannot share
+            pass
     return bool(torch.isfinite(t).all())
 
 

@@ -50,6 +50,7 @@ Jang, Gu, Poole, "Categorical reparameterization with Gumbel-softmax", ICLR 2017
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -58,6 +59,7 @@ import torch
 
 from relax.denormals import flush_denormals
 from relax.threads import planned_threads
+from relax.tuning import Tuning
 from relax.validation import all_finite, check_real
 from solvers import dcsg_fused
 from solvers.base import Solver
@@ -185,7 +187,8 @@ class DifferentiableCSG(Solver):
         if why is not None and wanted:
             raise ValueError(f"fused: the compiled D-CSG kernels do not apply here: {why}")
         if why is None and wanted is None:
-            return fused_planned(self.problem.f, w[..., 0].numel(), self.problem.budget)
+            return fused_planned(self.problem.f, w.numel() // w.shape[-1],
+                                 self.problem.budget)
         return why is None
 
     def _noise(self, w: torch.Tensor) -> list[torch.Tensor]:
@@ -471,9 +474,8 @@ class _DCSGFunction(torch.autograd.Function):
         if torch.is_grad_enabled():  # create_graph=True: replay the recorded path
             gw = _replayed_backward(ctx.problem, w, ctx.tau, ctx.hard, ctx.noise, grad)
         else:
-            f = ctx.problem.f
-            with torch.no_grad(), planned_threads(w.numel() // w.shape[-1] * f.entries,
-                                                 w.device, f.tuning):
+            f = ctx.problem.f  # grad mode is off here (a backward without create_graph)
+            with planned_threads(w.numel() // w.shape[-1] * f.entries, w.device, f.tuning):
                 gw = ctx.engine.backward(ctx.problem, w, grad, ctx.tape, ctx.tau, ctx.hard)
         _check_finite_gradient(gw, grad, ctx.problem.budget, ctx.tau, ctx.hard)
         return gw, None, None, None, None, None
@@ -523,9 +525,15 @@ def engine_costs(f: Any, rows: int, steps: int) -> tuple[float, float]:
     ``n`` (each step's softmax), the torch path shares a cost per step over the
     incidences among its rows (:data:`COST_TERMS`, the ``fused_*`` and ``torch_*`` fields
     of :mod:`relax.tuning`; bench case B5 fused-rows)."""
-    n, nnz = f.n, f.entries - f.n
+    return _modelled(f.tuning, rows, steps, f.n, f.entries - f.n)
+
+
+@functools.lru_cache(maxsize=256)
+def _modelled(tuning: Tuning, rows: int, steps: int, n: int, nnz: int) -> tuple[float, float]:
+    """:func:`engine_costs` of one size under one (frozen, hashable) table: a call's plan
+    is looked up, not summed again (a few us of a small call's Python)."""
     fused, torch_path = (
-        float(sum(getattr(f.tuning, name) * term(rows, steps, n, nnz)
+        float(sum(getattr(tuning, name) * term(rows, steps, n, nnz)
                   for name, term in COST_TERMS[engine])) for engine in ("fused", "torch"))
     return fused, torch_path
 

@@ -146,6 +146,8 @@ class Partition:
 
 
 _NO_GROUPS = Partition(np.zeros(0, np.int64), np.zeros(0, np.float64))
+_NO_NOISE = np.zeros((1, 0, 0))  # never read (has_noise False); the kernels' type
+_TINY = {dtype: float(torch.finfo(dtype).tiny) for dtype in DTYPES}
 
 
 def _check(w: torch.Tensor) -> None:
@@ -176,9 +178,9 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     moved_end = np.empty((rows, k), np.int64)
     nonzero_end = np.empty((rows, k), np.int64)
     miss = np.empty((rows, layout.weights.shape[0]), np_dtype)
-    noise_np = (np.zeros((1, 0, 0)) if noise is None
+    noise_np = (_NO_NOISE if noise is None
                 else noise.detach().to(torch.float64).reshape(rows, k, n + 1).numpy())
-    tiny = float(torch.finfo(dtype).tiny)
+    tiny = _TINY[dtype]
     grouped = partition is not None
     given = partition or _NO_GROUPS
     per_step = (rows, k, n) if grouped else (rows, 0, 0)

@@ -137,3 +137,19 @@ def test_check_false_skips_value_checks_only():
     f.gains_at(bad, torch.tensor([0]), check=False)
     # Lists and integer tensors still go through the full conversion.
     torch.testing.assert_close(f.gains([0, 1, 0], check=False), f.gains(torch.tensor([0., 1, 0])))
+
+
+@pytest.mark.parametrize("make", [
+    lambda v: v,  # plain
+    lambda v: v.clone().requires_grad_(),  # an autograd leaf: numpy reads its storage
+    lambda v: torch.stack([v, v], -1)[:, 0],  # a strided view
+    lambda v: v.to(torch.bfloat16),  # no numpy dtype: through torch
+    lambda v: v.to(torch.complex64).conj(),  # a conjugate view numpy cannot share
+])
+def test_all_finite_on_every_tensor_kind(make):
+    from relax.validation import all_finite
+
+    finite = torch.tensor([0.0, -1.5, 3.0e4])
+    assert all_finite(make(finite))
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        assert not all_finite(make(torch.tensor([0.0, bad, 1.0])))
