@@ -193,8 +193,9 @@ if numba is not None:
                               nonzero_end: Any, log_value: Any, starts: Any, final_miss: Any,
                               grad: Any, grouped: bool, groups: Any, n_groups: int,
                               rooms: Any, dvals: Any) -> Any:
-        """:func:`_backward_kernel` on every row of a batch, in one call."""
-        gw = np.empty(grad.shape, np.float64)
+        """:func:`_backward_kernel` on every row of a batch, in one call; the gradient in
+        the working dtype (each float64 sum rounded once, as torch's cast would)."""
+        gw = np.empty(grad.shape, final_rest.dtype)
         for r in range(grad.shape[0]):
             mv = slice(starts[0, r], starts[0, r + 1])
             nz = slice(starts[1, r], starts[1, r + 1])

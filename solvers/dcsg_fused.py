@@ -212,4 +212,4 @@ def fused_backward(layout: CoverageLayout, w: torch.Tensor, lam: float, tau: flo
         tape.moved_rest, tape.moved_end, tape.nonzero, tape.nonzero_p, tape.nonzero_end,
         tape.log_value, tape.starts, tape.weighted_miss, grad.detach().contiguous().numpy(),
         grouped, partition.groups, partition.size, tape.rooms, tape.dvals)
-    return torch.from_numpy(gw).to(w.dtype)
+    return torch.from_numpy(gw)
