@@ -45,6 +45,7 @@ from comparisons.tooling.bench.harness import (
     timed_forward_backward,
     weighted_instance,
 )
+from comparisons.tooling.bench.passes import GAIN_PASS, INDEX_STREAM, gain_pass, index_stream
 from comparisons.tooling.bench.sparse import (
     dcsg_entry_passes,
     dcsg_step_changes,
@@ -81,6 +82,8 @@ FLAT_COSTS = ((0.0, 20.0), (0.0, 0.5))  # U(low, high), not tied to the values
 
 FLAT_CASES = {case: CASES[case] for case in ("csg", "dcsg forward + backward", TRAIN)}
 UNIT = Case(spmv_case)  # every part's SpMV unit, in the same rounds as its cases
+# the floor table's cost of one pass (.passes), beside the unit in the D-CSG parts
+PASS_CASES = {GAIN_PASS: Case(gain_pass), INDEX_STREAM: Case(index_stream)}
 ROUNDS = {"": "b3_repeats"}  # every size's cases in the same rounds (Part.together)
 PROFILED = "dcsg torch path forward + backward"  # the fused path is one opaque call
 
@@ -217,8 +220,13 @@ def _floor_row(m: Measured, instance: str) -> dict[str, Any]:
     setting: Setting = m.instance.value
     passes = dcsg_entry_passes(setting.problem, setting.w)
     spmv = _in_spmv(m, FLOORED)
+    unit = m.seconds(SPMV)
+    gain, stream = (in_spmv(m.seconds(case), unit) for case in (GAIN_PASS, INDEX_STREAM))
     return {"instance": instance, "n": m.instance.fields["n"],
             "nnz": m.instance.fields["nnz"], **passes, **spmv,
+            "gain_pass_spmv": gain, "index_stream_spmv": stream,
+            # the floor if every pass cost no more than one bare gain pass
+            "floor_at_gain_pass_spmv": None if gain is None else passes["passes"] * gain,
             "spmv_per_pass": ratio(spmv["spmv_units"], passes["passes"]),
             "forward_spmv_per_pass": ratio(spmv["forward_spmv_units"],
                                            passes["forward_passes"]),
@@ -333,14 +341,22 @@ NOTES = (
     "weighted coverage with each element covering exactly the same number of random "
     "targets and costs not tied to the values; the 20 and 100 SpMV targets are issue 21's "
     "goals for this work, stated here before they are met.",
+    "The floor table (dcsg_floor_rows): the passes over the incidence D-CSG's steps cannot "
+    "skip (sparse.dcsg_entry_passes) beside the measured time; 'one gain pass' is every "
+    "element's exact gain summed once by the compiled kernels' own loop over a float32 "
+    "table, 'index stream' the same rows' index reads alone (bench.passes), both timed in "
+    "the same rounds as the unit. 'floor at one gain pass each' is the floor's passes at "
+    "that cost: what an exact kernel would take if none of its passes wrote anything.",
 )
 
 B3 = Benchmark(
     name="B3", title="scale: n up to 10,000, m = 10 n, up to 10^6 incidences, k = 50",
-    parts={"coverage": Part(_instances("coverage"), {**CASES, SPMV: UNIT}, ROUNDS),
+    parts={"coverage": Part(_instances("coverage"), {**CASES, SPMV: UNIT, **PASS_CASES},
+                            ROUNDS),
            "probabilistic": Part(_instances("probabilistic"),
                                  {**{case: CASES[case] for case in B3_PROBABILISTIC_CASES},
                                   SPMV: UNIT}, ROUNDS),
-           "flat gain": Part(_flat_instances, {**FLAT_CASES, SPMV: UNIT}, ROUNDS)},
+           "flat gain": Part(_flat_instances, {**FLAT_CASES, SPMV: UNIT, **PASS_CASES},
+                             ROUNDS)},
     baseline="csg", result=_result, settings=_settings, targets=TARGETS, notes=NOTES,
 )

@@ -220,7 +220,7 @@ def _settings(sizes: Sizes, measured: dict[str, list[Measured]]) -> dict[str, An
             "timed": "forward + backward", "all threads": os.cpu_count(),
             "threads_min_entries": tuning.TUNING.threads_min_entries,
             "threads_unprobed_entries": tuning.TUNING.threads_unprobed_entries,
-            "rounds": sizes.b3_repeats}
+            "rounds": sizes.b7_repeats}
 
 
 def _worst(key: str, best: bool = False) -> Any:
@@ -233,7 +233,7 @@ def _worst(key: str, best: bool = False) -> Any:
 B7 = Benchmark(
     name="B7", title="threads: one intra-op thread or one per core, idle and beside a busy "
                      "process",
-    parts={"points": Part(_instances, CASES, rounds={"": "b3_repeats"})},
+    parts={"points": Part(_instances, CASES, rounds={"": "b7_repeats"})},
     baseline=case_name("1 thread", "idle"), result=_result, settings=_settings,
     session=_session,
     targets=(

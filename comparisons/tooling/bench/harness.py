@@ -49,6 +49,9 @@ class Sizes:
     b4_submodlib_k: int = 50
     b4_submodlib_batch: int = 64
     b4_submodlib_repeats: int = 10
+    # B7's busy cases share two cores with a spinning process: their medians need more
+    # rounds than an idle case's to settle
+    b7_repeats: int = 11
     memory_all_cases: bool = True
 
 
@@ -58,7 +61,7 @@ TINY = Sizes(b1_repeats=10, b2_batch=8, b2_n=20, b2_m=100, b2_k=4, b2_density=0.
              b3_sizes=((100, 1_000, 5_000), (300, 3_000, 15_000)), b3_k=10, b3_repeats=2,
              b4_repeats=1, weighted_sizes=((100, 1_000, 10), (300, 3_000, 20)),
              b4_submodlib_k=10, b4_submodlib_batch=4, b4_submodlib_repeats=2,
-             memory_all_cases=False)
+             b7_repeats=2, memory_all_cases=False)
 
 
 # ---------------------------------------------------------------------------- timing

@@ -157,11 +157,15 @@ def _b3_spmv_tables(result: dict[str, Any]) -> list[tuple[list[str], list[list[A
         tables.append((["D-CSG instance", "n", "nnz", "support per step", "reached per step",
                         "moved per step", "forward (passes)", "backward (passes)",
                         "floor (passes)", "measured (SpMV)", "SpMV per pass",
-                        "forward SpMV per pass", "backward SpMV per pass"],
+                        "forward SpMV per pass", "backward SpMV per pass",
+                        "one gain pass (SpMV)", "index stream (SpMV)",
+                        "floor at one gain pass each (SpMV)"],
                        [[r["instance"], r["n"], r["nnz"], r["support_mean"], r["reach_mean"],
                          r["moved_mean"], r["forward_passes"], r["backward_passes"],
                          r["passes"], r["spmv_units"], r["spmv_per_pass"],
-                         r["forward_spmv_per_pass"], r["backward_spmv_per_pass"]]
+                         r["forward_spmv_per_pass"], r["backward_spmv_per_pass"],
+                         r["gain_pass_spmv"], r["index_stream_spmv"],
+                         r["floor_at_gain_pass_spmv"]]
                         for r in floors]))
     return tables
 

@@ -158,6 +158,9 @@ def check_b3_spmv(b3: dict) -> None:
         assert 0 < r["forward_passes"] < r["backward_passes"]
         assert r["passes"] == pytest.approx(r["forward_passes"] + r["backward_passes"])
         assert r["spmv_per_pass"] == pytest.approx(r["spmv_units"] / r["passes"])
+        # one pass's cost, timed beside the unit (no order asserted between timings)
+        assert r["index_stream_spmv"] > 0 and r["gain_pass_spmv"] > 0
+        assert r["floor_at_gain_pass_spmv"] == pytest.approx(r["passes"] * r["gain_pass_spmv"])
 
 
 def check_b4_submodlib(b4: dict) -> None:

@@ -1,0 +1,80 @@
+"""What one pass over the incidence costs on this machine, for B3's floor table.
+
+D-CSG's floor (:func:`.sparse.dcsg_entry_passes`) counts passes over the incidence; what a
+pass costs bounds what any kernel that makes them can reach. Two passes are timed here,
+compiled (numba), over the function's own layout (:meth:`relax.WeightedCoverage.
+coverage_layout`), in the same rounds as the SpMV unit:
+
+* ``gain pass``: every element's exact gain ``sum_{u in T_j} a_u P_u`` from a float32
+  table of ``a P`` (``P = 1``: the values do not change the time), summed in float64 with
+  the compiled kernels' loop and flags (reassociated sums, so LLVM may vectorize), which
+  every D-CSG pass runs in some form (the scatter and the undo add writes to it). It is
+  written out here, as the bench reads the library's public API only;
+* ``index stream``: the same rows' target indices summed and nothing else: the memory
+  traffic a pass cannot avoid, its bandwidth floor.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from comparisons.tooling.bench.harness import Phases, Run, Setting, clock
+
+__all__ = ["GAIN_PASS", "INDEX_STREAM", "gain_pass", "index_stream"]
+
+GAIN_PASS = "one gain pass (the kernels' loop)"
+INDEX_STREAM = "index stream alone"
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency
+    numba = None
+
+if numba is not None:
+    @numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+    def _gain_pass(e_ptr: Any, e_tgt: Any, table: Any, out: Any) -> None:
+        for j in range(out.shape[0]):
+            acc = 0.0
+            for q in range(e_ptr[j], e_ptr[j + 1]):
+                acc += table[e_tgt[q]]
+            out[j] = acc
+
+    @numba.njit(cache=True, nogil=True)
+    def _index_stream(e_ptr: Any, e_tgt: Any, out: Any) -> None:
+        for j in range(out.shape[0]):
+            acc = 0
+            for q in range(e_ptr[j], e_ptr[j + 1]):
+                acc += e_tgt[q]
+            out[j] = acc
+
+
+def _timed(step: Any) -> Run:
+    def run() -> Phases:
+        start = clock()
+        step()
+        return {"solve": clock() - start}
+    return run
+
+
+def gain_pass(setting: Setting) -> Run | None:
+    """One compiled pass of exact gains over ``setting``'s layout (``None`` without
+    numba or a coverage layout)."""
+    f = setting.problem.f
+    if numba is None or not f.has_coverage_layout:
+        return None
+    layout = f.coverage_layout()
+    table = layout.weights.astype(np.float32)  # a P at P = 1
+    out = np.empty(f.n, np.float64)
+    return _timed(lambda: _gain_pass(layout.e_ptr, layout.e_tgt, table, out))
+
+
+def index_stream(setting: Setting) -> Run | None:
+    """The same rows' index reads alone (``None`` without numba or a coverage layout)."""
+    f = setting.problem.f
+    if numba is None or not f.has_coverage_layout:
+        return None
+    layout = f.coverage_layout()
+    out = np.empty(f.n, np.int64)
+    return _timed(lambda: _index_stream(layout.e_ptr, layout.e_tgt, out))
