@@ -92,6 +92,11 @@ class Tuning:
         16, "B5 bag-columns",
         "sparse products of at least this many columns on CPU go through embedding_bag, "
         "narrower ones through torch's CSR kernel")
+    prefetch_min_entries: int = _cutoff(
+        1 << 16, "B5 prefetch",
+        "compiled D-CSG kernels prefetch each next row's index lines from this many "
+        "incidences (an index array past a core's L2); below it the caches hold the rows "
+        "and the hint only costs instructions")
     threads_min_entries: int = _cutoff(
         1 << 15, "B7 threads",
         "solver calls whose step touches at least this many entries (rows x f.entries, "

@@ -34,7 +34,7 @@ if numba is not None:
                          moved_rest: Any, moved_end: Any, nonzero: Any, nonzero_p: Any,
                          nonzero_end: Any, log_value: Any, final_miss: Any, grad: Any,
                          grouped: bool, groups: Any, n_groups: int, rooms: Any,
-                         dvals: Any) -> Any:
+                         dvals: Any, prefetch: bool) -> Any:
         """One row's backward, in the forward's local target ids (``e_tgt``; the row's
         first ``m`` ids, ``target_of`` the layout's target of each, ``row_end`` one past
         each row's largest). Each step's ``1 - s``
@@ -80,7 +80,7 @@ if numba is not None:
             start = moved_end[t - 1] if t > 0 else 0
             for c in range(moved_end[t] - 1, start - 1, -1):  # a P as it was at step t
                 j = moved[c]
-                if c > start:
+                if prefetch and c > start:
                     prefetch_row(e_ptr, e_tgt, moved[c - 1])
                 rest[j] = moved_rest[c]
                 width = np.int64(e_ptr[j + 1] - e_ptr[j])
@@ -112,7 +112,7 @@ if numba is not None:
             # dz = p (dq - <p, dq>) / tau with dq = gs (1 - s); dP_u = sum_{j covers u} dz_j
             for c in range(count):
                 j = support[c]
-                if c + 1 < count:
+                if prefetch and c + 1 < count:
                     prefetch_row(e_ptr, e_tgt, support[c + 1])
                 if grouped:
                     dz[j] = prob[j] * (gs[j] * rho[j] * rest[j] - dot) / tau
@@ -134,7 +134,7 @@ if numba is not None:
             # vjp_l = -sum_{u in T_l} a_u dP_u prod_{i != l covers u} (1 - s_i).
             for c in range(reach[t]):
                 j = order[c]
-                if c + 1 < reach[t]:
+                if prefetch and c + 1 < reach[t]:
                     prefetch_row(e_ptr, e_tgt, order[c + 1])
                 rest_j = rest[j]
                 acc = 0.0
@@ -176,7 +176,7 @@ if numba is not None:
                     continue
                 dz[j] = 0.0
                 if not sweep:
-                    if c + 1 < count:
+                    if prefetch and c + 1 < count:
                         prefetch_row(e_ptr, e_tgt, support[c + 1])
                     for q in range(e_ptr[j], e_ptr[j + 1]):
                         miss[e_tgt[q], 1] = 0.0
@@ -192,7 +192,7 @@ if numba is not None:
                               moved_rest: Any, moved_end: Any, nonzero: Any, nonzero_p: Any,
                               nonzero_end: Any, log_value: Any, starts: Any, final_miss: Any,
                               grad: Any, grouped: bool, groups: Any, n_groups: int,
-                              rooms: Any, dvals: Any) -> Any:
+                              rooms: Any, dvals: Any, prefetch: bool) -> Any:
         """:func:`_backward_kernel` on every row of a batch, in one call; the gradient in
         the working dtype (each float64 sum rounded once, as torch's cast would)."""
         gw = np.empty(grad.shape, final_rest.dtype)
@@ -205,5 +205,5 @@ if numba is not None:
                 lam2, tau, hard, final_rest[r], first[r], choice[r], moved[mv],
                 moved_rest[mv], moved_end[r], nonzero[nz], nonzero_p[nz], nonzero_end[r],
                 log_value[starts[2, r]:starts[2, r + 1]], final_miss[r], grad[r], grouped,
-                groups, n_groups, rooms[r], dvals[r])
+                groups, n_groups, rooms[r], dvals[r], prefetch)
         return gw

@@ -120,7 +120,7 @@ if numba is not None:
                         s: Any, rest: Any, stop_p: Any, first: Any, choice: Any,
                         moved_end: Any, nonzero_end: Any, grouped: bool, groups: Any,
                         capacity: Any, rooms: Any, dvals: Any, weighted_miss: Any,
-                        lists: Any, ends: Any, local: Local) -> Any:
+                        lists: Any, ends: Any, local: Local, prefetch: bool) -> Any:
         """One row's ``k`` steps from ``s = 0`` (``rest = 1 - s`` kept beside it); its
         tape appended to the batch's ``lists`` (``moved``, ``moved_rest``, ``nonzero``,
         ``nonzero_p``, ``log_value``, each doubled when full) after their ``ends``, its
@@ -209,7 +209,7 @@ if numba is not None:
                 j = candidates[c]
                 # The next row's index lines while this one is summed, if its bound passes
                 # now (high only rises: one that fails now is skipped).
-                if c + 1 < count and logits[candidates[c + 1]] - high >= cut:
+                if prefetch and c + 1 < count and logits[candidates[c + 1]] - high >= cut:
                     ahead = candidates[c + 1]
                     prefetch_row(e_ptr, local.e_tgt if local.mapped[ahead] else e_tgt, ahead)
                 if logits[j] - high < cut:
@@ -289,7 +289,7 @@ if numba is not None:
                 count_moved += 1
             for c in range(step_start, count_moved):
                 j = moved[c]
-                if c + 1 < count_moved:  # every moved row was evaluated: it is local
+                if prefetch and c + 1 < count_moved:  # every moved row was evaluated: local
                     prefetch_row(e_ptr, local.e_tgt, moved[c + 1])
                 ratio = ratios[c - step_start]
                 begin = e_ptr[j]
@@ -312,7 +312,7 @@ if numba is not None:
                              hard: bool, tiny: float, s: Any, rest: Any, stop_p: Any,
                              first: Any, choice: Any, moved_end: Any, nonzero_end: Any,
                              weighted_miss: Any, grouped: bool, groups: Any, capacity: Any,
-                             rooms: Any, dvals: Any) -> Any:
+                             rooms: Any, dvals: Any, prefetch: bool) -> Any:
         """:func:`_forward_kernel` on every row of a batch, in one call (a call from
         Python costs more than a small row's work); the rows' tapes written one after the
         other into one set of lists, which grow by doubling (no per-row copy)."""
@@ -347,7 +347,7 @@ if numba is not None:
                 has_noise, tau,
                 hard, tiny, s[r], rest[r], stop_p[r], first[r], choice[r], moved_end[r],
                 nonzero_end[r], grouped, groups, capacity, rooms[r], dvals[r],
-                weighted_miss[r], lists, ends, local)
+                weighted_miss[r], lists, ends, local, prefetch)
             row_targets[r] = ends[3]
             starts[0, r + 1] = ends[0]
             starts[1, r + 1] = ends[1]

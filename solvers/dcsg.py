@@ -445,7 +445,8 @@ class _FusedEngine:
             return torch.zeros_like(w)
         n = w.shape[-1]
         gw = dcsg_fused.fused_backward(problem.f.coverage_layout(), w.reshape(-1, n),
-                                       problem.lam, tau, hard, tapes, grad.reshape(-1, n))
+                                       problem.lam, tau, hard, tapes, grad.reshape(-1, n),
+                                       _prefetched(problem))
         return gw.reshape(w.shape)
 
 
@@ -561,8 +562,16 @@ def _fused_rows(problem: Problem, w: torch.Tensor, tau: float, hard: bool,
         return torch.zeros_like(w), None
     steps = None if noise is None else torch.stack(noise, dim=-2).reshape(-1, k, n + 1)
     s, tape = dcsg_fused.fused_forward(problem.f.coverage_layout(), flat, problem.lam, k,
-                                       tau, hard, steps, _partition(problem))
+                                       tau, hard, steps, _partition(problem),
+                                       _prefetched(problem))
     return s.reshape(w.shape), tape
+
+
+def _prefetched(problem: Problem) -> bool:
+    """Whether the compiled kernels prefetch rows on ``problem``'s function: from
+    ``tuning.prefetch_min_entries`` incidences (bench B5 prefetch)."""
+    f = problem.f
+    return f.entries - f.n >= f.tuning.prefetch_min_entries
 
 
 def _partition(problem: Problem) -> dcsg_fused.Partition | None:

@@ -157,13 +157,16 @@ def _check(w: torch.Tensor) -> None:
 
 
 def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, tau: float,
-                  hard: bool, noise: torch.Tensor | None, partition: Partition | None = None
-                  ) -> tuple[torch.Tensor, FusedTape]:
+                  hard: bool, noise: torch.Tensor | None, partition: Partition | None = None,
+                  prefetch: bool = True) -> tuple[torch.Tensor, FusedTape]:
     """D-CSG's ``s_k`` for the rows of ``w`` (shape ``(R, n)``) and their tape.
 
     ``noise``: ``(R, k, n + 1)`` Gumbel noise of the steps' logits, or ``None``.
     ``partition``: the problem's groups (each step scaled by its group's room, as
     :func:`solvers.dcsg._grouped_step_in_place`), or ``None``.
+    ``prefetch``: ask for each next row's index lines ahead of its walk
+    (:mod:`solvers._prefetch`; ``tuning.prefetch_min_entries`` says where that pays). It
+    changes no value.
     """
     _check(w)
     rows, n = w.shape
@@ -192,7 +195,7 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
         noise_np,
         noise is not None, float(tau), bool(hard), tiny, s, rest, stop_p, first, choice,
         moved_end, nonzero_end, miss, grouped, given.groups, given.capacity.astype(np_dtype),
-        rooms, dvals)
+        rooms, dvals, bool(prefetch))
     tape = FusedTape(rest, first, choice, stop_p, moved, moved_rest, moved_end, nonzero,
                      nonzero_p, nonzero_end, log_value, starts, miss, local_tgt, target_of,
                      row_end, row_targets, rooms, dvals, partition)
@@ -200,9 +203,11 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
 
 
 def fused_backward(layout: CoverageLayout, w: torch.Tensor, lam: float, tau: float,
-                   hard: bool, tape: FusedTape, grad: torch.Tensor) -> torch.Tensor:
+                   hard: bool, tape: FusedTape, grad: torch.Tensor, prefetch: bool = True
+                   ) -> torch.Tensor:
     """The gradient with respect to the rows ``w`` (``(R, n)``) given the cotangent
-    ``grad`` of their ``s_k`` (the groups, if any, are the tape's)."""
+    ``grad`` of their ``s_k`` (the groups, if any, are the tape's; ``prefetch`` as in
+    :func:`fused_forward`)."""
     grouped = tape.partition is not None
     partition = tape.partition or _NO_GROUPS
     gw = _backward_rows_kernel(
@@ -211,5 +216,5 @@ def fused_backward(layout: CoverageLayout, w: torch.Tensor, lam: float, tau: flo
         2.0 * lam, float(tau), bool(hard), tape.rest, tape.first, tape.choice, tape.moved,
         tape.moved_rest, tape.moved_end, tape.nonzero, tape.nonzero_p, tape.nonzero_end,
         tape.log_value, tape.starts, tape.weighted_miss, grad.detach().contiguous().numpy(),
-        grouped, partition.groups, partition.size, tape.rooms, tape.dvals)
+        grouped, partition.groups, partition.size, tape.rooms, tape.dvals, bool(prefetch))
     return torch.from_numpy(gw)

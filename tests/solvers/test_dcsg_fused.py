@@ -240,3 +240,34 @@ def test_prefetch_row_reads_nothing_and_changes_nothing():
         index = np.arange(40, dtype=dtype)
         assert walk(ptr, index) == sum(range(40))
         np.testing.assert_array_equal(index, np.arange(40))
+
+
+@pytest.mark.parametrize("grouped", [False, True])
+def test_the_row_prefetch_changes_no_value(grouped):
+    # tuning.prefetch_min_entries only moves where the kernels ask for rows ahead: the
+    # outputs and gradients with and without it are bitwise equal (float32, noise on),
+    # and the default plan follows the cut-off.
+    import dataclasses
+
+    from solvers.dcsg import _prefetched
+
+    rng = np.random.default_rng(52)
+    problem, W = _instance(rng, 200, 600, 0.05, 8, batch=(3,))
+    if grouped:
+        groups = torch.from_numpy(rng.integers(0, 4, 200))
+        problem = Problem(problem.f, k=8, lam=problem.lam, groups=groups,
+                          capacity=torch.tensor([1, 2, 2, 3]))
+    W = W.float()
+    probe = torch.from_numpy(rng.standard_normal(W.shape)).float()
+    f = problem.f
+    results = []
+    for cutoff in (0, 10**12):
+        f.tuning = dataclasses.replace(f.tuning, prefetch_min_entries=cutoff)
+        assert _prefetched(problem) is (cutoff == 0)
+        solver = make("dcsg", problem, noise=True, seed=4, fused=True)
+        w = W.clone().requires_grad_()
+        x = solver(w)
+        (g,) = torch.autograd.grad((x * probe).sum(), w)
+        results.append((x, g))
+    (x_on, g_on), (x_off, g_off) = results
+    assert torch.equal(x_on, x_off) and torch.equal(g_on, g_off)

@@ -148,6 +148,18 @@ CHOICES: dict[str, Choice] = {
         solver="dcsg", backward=True, option="fused",
         points=lambda tiny: [(n, m, nnz, rows) for n, m, nnz in _FUSED_FUNCTIONS
                              for rows in (1, 8, 32, 128)][: 2 if tiny else None]),
+    # The compiled D-CSG kernels' row prefetch (solvers._prefetch), on or off: it pays
+    # where the index array outgrows a core's L2, costs where the rows sit in cache.
+    "prefetch": Choice(
+        field="prefetch_min_entries", kernels=("prefetch", "plain"),
+        force=lambda f, k: _tuned(f, prefetch_min_entries=0 if k == "prefetch" else _HUGE),
+        planned=lambda s: ("prefetch" if s.f.entries - s.f.n >= s.f.tuning.prefetch_min_entries
+                           else "plain"),
+        solver="dcsg", backward=True, options={"fused": True},
+        points=lambda tiny: [(100, 1000, 2000, 32), (1000, 10_000, 10_000, 32),
+                             (1000, 10_000, 30_000, 8), (1000, 10_000, 50_000, 8),
+                             (3000, 30_000, 100_000, 8), (3000, 30_000, 300_000, 1),
+                             (10_000, 100_000, 1_000_000, 1)][: 2 if tiny else None]),
     "bag-columns": Choice(
         field="bag_columns", kernels=("embedding-bag", "csr"),
         force=lambda f, k: f, planned=_columns_planned, solver="dcsg", backward=True,
