@@ -82,8 +82,24 @@ class _Busy:
             if sig == signal.SIGSTOP:
                 # a runnable process stops only once it next runs (on a loaded machine,
                 # milliseconds later): wait for it, or the next idle case shares a core
-                os.waitpid(cls.process.pid, os.WUNTRACED)
+                _wait_stopped(cls.process.pid)
         cpu_load.forget()  # the next plan reads the load as it is now
+
+
+def _wait_stopped(pid: int, limit: float = 2.0) -> None:
+    """Until the child ``pid`` reports its stop (``waitpid``, ``WUNTRACED``), at most
+    ``limit`` seconds: polled, so a child that cannot report (already stopped, or gone)
+    never hangs the benchmark."""
+    deadline = time.monotonic() + limit
+    while time.monotonic() < deadline:
+        try:
+            done, status = os.waitpid(pid, os.WUNTRACED | os.WNOHANG)
+        except ChildProcessError:  # reaped elsewhere: nothing to wait for
+            return
+        if done and (os.WIFSTOPPED(status) or os.WIFEXITED(status)
+                     or os.WIFSIGNALED(status)):
+            return
+        time.sleep(0.0005)
 
 
 @contextlib.contextmanager

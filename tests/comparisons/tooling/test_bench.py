@@ -6,8 +6,10 @@ import ast
 import dataclasses
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -597,3 +599,24 @@ def test_b4_session_keeps_torch_on_one_thread() -> None:
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(threads)
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGSTOP") or not os.path.exists("/proc/self/stat"),
+                    reason="needs POSIX signals and Linux /proc")
+def test_b7_waits_for_its_neighbour_to_stop_and_never_hangs() -> None:
+    from comparisons.tooling.bench import b7
+
+    spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        spinner.send_signal(signal.SIGSTOP)
+        b7._wait_stopped(spinner.pid)
+        with open(f"/proc/{spinner.pid}/stat") as stat:
+            assert stat.read().rsplit(")", 1)[1].split()[0] == "T"
+        # stopped already: nothing more will be reported, and the wait ends at its limit
+        start = time.monotonic()
+        spinner.send_signal(signal.SIGSTOP)
+        b7._wait_stopped(spinner.pid, limit=0.1)
+        assert time.monotonic() - start < 5
+    finally:
+        spinner.kill()
+        spinner.wait()
