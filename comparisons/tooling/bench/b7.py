@@ -44,11 +44,11 @@ from comparisons.tooling.bench.definition import (
 from comparisons.tooling.bench.harness import (
     DTYPE,
     TINY,
-    Phases,
     Run,
     Sizes,
     clock,
     random_incidence,
+    timed_forward_backward,
 )
 
 K = 10
@@ -149,22 +149,6 @@ def case_name(count: str, condition: str) -> str:
     return f"{count}, {condition}"
 
 
-def _solver_call(solver: Any, w: torch.Tensor, probe: torch.Tensor) -> Run:
-    """The solver's forward with gradient tracking, then its backward fed ``probe`` as
-    the cotangent (``x.backward(probe)``): only the solver's own work, which its thread
-    plan covers. A task loss around it (``(x * probe).sum()``, as elsewhere in the bench)
-    would add the caller's ops at the caller's count, which beside a busy process stall
-    for time slices whatever the solver plans."""
-    def run() -> Phases:
-        leaf = w.detach().requires_grad_()
-        start = clock()
-        x = solver(leaf)
-        mid = clock()
-        x.backward(probe)
-        return {"forward": mid - start, "backward": clock() - mid}
-    return run
-
-
 def _case(count: str, condition: str) -> Case:
     def make(point: Point) -> Run:
         from relax.threads import threads_for
@@ -172,8 +156,11 @@ def _case(count: str, condition: str) -> Case:
 
         threads = COUNTS[count] or os.cpu_count() or 1
         f = point.problem.f
-        run = _solver_call(make_solver("dcsg", point.problem, fused=False).eval(),
-                           point.w, point.probe)
+        # The solver's backward fed the cotangent directly: a task loss around it would
+        # add the caller's ops at the caller's count, which beside a busy process stall
+        # for time slices whatever the solver plans.
+        run = timed_forward_backward(make_solver("dcsg", point.problem, fused=False).eval(),
+                                     point.w, point.probe, through_loss=False)
         entries = point.w.shape[0] * f.entries
 
         def timed() -> dict[str, float]:

@@ -113,15 +113,21 @@ def timed_forward(solver: Any, w: torch.Tensor) -> Run:
     return run
 
 
-def timed_forward_backward(solver: Any, w: torch.Tensor, probe: torch.Tensor) -> Run:
+def timed_forward_backward(solver: Any, w: torch.Tensor, probe: torch.Tensor,
+                           through_loss: bool = True) -> Run:
     """Forward with gradient tracking, then ``(x * probe).sum().backward()``: one
-    vector-Jacobian product of the solver, without any task loss around it."""
+    vector-Jacobian product of the solver, without any task loss around it.
+    ``through_loss=False`` feeds ``probe`` to the solver's backward directly
+    (``x.backward(probe)``), so no op outside the solver is timed."""
     def run() -> Phases:
         leaf = w.detach().requires_grad_()
         start = clock()
         x = solver(leaf)
         mid = clock()
-        (x * probe).sum().backward()
+        if through_loss:
+            (x * probe).sum().backward()
+        else:
+            x.backward(probe)
         return {"forward": mid - start, "backward": clock() - mid}
     return run
 
