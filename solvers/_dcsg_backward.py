@@ -45,13 +45,14 @@ if numba is not None:
         n = final_rest.shape[0]
         rest = final_rest.copy()  # 1 - s before the step being undone
         prob = np.zeros(n, final_rest.dtype)  # that step's softmax (0 off its support)
-        # a P and dP side by side in the working dtype (miss[u, 0], miss[u, 1]): the
-        # vector-Jacobian product reads both at random targets, its main cost, and a pair
-        # shares one cache line (float64 pairs, or a step tag, cost more).
-        miss = np.empty((m, 2), final_rest.dtype)
-        for u in range(m):
-            miss[u, 0] = final_miss[u]
-            miss[u, 1] = 0.0
+        # a P, dP and their product y = a P dP by local id, each its own array in the
+        # working dtype: the scatter writes only dP and the vector-Jacobian product reads
+        # only y at random targets, so each walk's random accesses stay within one array
+        # the size of a core's L2 at m' = 10^5 (a P and dP side by side, as pairs, cost
+        # 1.26x for the scatter and 1.6x for the read on B3's flat-gain instance).
+        weighted = final_miss[:m].copy()
+        dp = np.zeros(m, final_rest.dtype)
+        y = np.zeros(m, final_rest.dtype)
         gs = grad.astype(np.float64)  # the cotangent of s after the step being undone
         gw = np.zeros(n, np.float64)
         dz = np.zeros(n, np.float64)
@@ -88,7 +89,7 @@ if numba is not None:
                 entry = log_value[pos:pos + width]
                 begin = e_ptr[j]
                 for e in range(width):
-                    miss[e_tgt[begin + np.uint64(e)], 0] = entry[e]
+                    weighted[e_tgt[begin + np.uint64(e)]] = entry[e]
             listed = nonzero_end[t - 1] if t > 0 else 0
             for c in range(listed, nonzero_end[t]):
                 prob[nonzero[c]] = nonzero_p[c]
@@ -127,9 +128,16 @@ if numba is not None:
                     continue
                 touched += np.int64(e_ptr[j + 1] - e_ptr[j])
                 written = max(written, row_end[j])
-                step = dz[j]  # hoisted: stores into miss might alias dz for all numba knows
+                step = dz[j]  # hoisted: stores into dp might alias dz for all numba knows
                 for q in range(e_ptr[j], e_ptr[j + 1]):
-                    miss[e_tgt[q], 1] += step
+                    dp[e_tgt[q]] += step
+            # y = a P dP over the ids written, by one sequential sweep where the scatter's
+            # random writes would cost more (as the clearing below); else the product is
+            # taken entry by entry in the read.
+            sweep = touched * _SWEEP_PER_ENTRY > written
+            if sweep:
+                for u in range(written):
+                    y[u] = dp[u] * weighted[u]
             # gs' = gs (1 - q) + vjp_gains(dz) + 2 lam w dz on V_t, with
             # vjp_l = -sum_{u in T_l} a_u dP_u prod_{i != l covers u} (1 - s_i).
             for c in range(reach[t]):
@@ -138,35 +146,39 @@ if numba is not None:
                     prefetch_row(e_ptr, e_tgt, order[c + 1])
                 rest_j = rest[j]
                 acc = 0.0
-                if rest_j > 0:
+                if rest_j > 0 and sweep:
+                    for q in range(e_ptr[j], e_ptr[j + 1]):
+                        acc += y[e_tgt[q]]
+                    acc /= rest_j
+                elif rest_j > 0:
                     for q in range(e_ptr[j], e_ptr[j + 1]):
                         u = e_tgt[q]
-                        acc += miss[u, 1] * miss[u, 0]
+                        acc += dp[u] * weighted[u]
                     acc /= rest_j
                 else:
                     for q in range(e_ptr[j], e_ptr[j + 1]):
                         u = e_tgt[q]
-                        if miss[u, 1] == 0:
+                        if dp[u] == 0:
                             continue
                         target = target_of[u]
                         others = weights[target]
                         for r in range(t_ptr[target], t_ptr[target + np.uint64(1)]):
                             if t_el[r] != j:
                                 others *= rest[t_el[r]]
-                        acc += miss[u, 1] * others
+                        acc += dp[u] * others
                 q_j = (1.0 if choice[t] == j else 0.0) if hard else prob[j]
                 if grouped:
                     gs[j] = (gs[j] - gs[j] * q_j * rho[j] - acc + penalty[j] * dz[j]
                              - room_grad[groups[j]])
                 else:
                     gs[j] = gs[j] - gs[j] * q_j - acc + penalty[j] * dz[j]
-            # dP back to 0: one sequential sweep over the ids written when the scatter's
-            # random writes would cost more (a random write costs about _SWEEP_PER_ENTRY
-            # sequential ones).
-            sweep = touched * _SWEEP_PER_ENTRY > written
+            # dP (and y) back to 0: one sequential sweep over the ids written when the
+            # scatter's random writes would cost more (a random write costs about
+            # _SWEEP_PER_ENTRY sequential ones).
             if sweep:
                 for u in range(written):
-                    miss[u, 1] = 0.0
+                    dp[u] = 0.0
+                    y[u] = 0.0
             for c in range(count):
                 j = support[c]
                 gw[j] -= lam2 * dz[j] * rest[j]
@@ -179,7 +191,7 @@ if numba is not None:
                     if prefetch and c + 1 < count:
                         prefetch_row(e_ptr, e_tgt, support[c + 1])
                     for q in range(e_ptr[j], e_ptr[j + 1]):
-                        miss[e_tgt[q], 1] = 0.0
+                        dp[e_tgt[q]] = 0.0
             for c in range(listed, nonzero_end[t]):
                 prob[nonzero[c]] = 0.0
         return gw
