@@ -312,17 +312,17 @@ if numba is not None:
                              hard: bool, tiny: float, s: Any, rest: Any, stop_p: Any,
                              first: Any, choice: Any, moved_end: Any, nonzero_end: Any,
                              weighted_miss: Any, grouped: bool, groups: Any, capacity: Any,
-                             rooms: Any, dvals: Any, prefetch: bool) -> Any:
+                             rooms: Any, dvals: Any, prefetch: bool, lists: Any,
+                             local_tgt: Any) -> Any:
         """:func:`_forward_kernel` on every row of a batch, in one call (a call from
         Python costs more than a small row's work); the rows' tapes written one after the
-        other into one set of lists, which grow by doubling (no per-row copy)."""
+        other into one set of ``lists`` (``moved``, ``moved_rest``, ``nonzero``,
+        ``nonzero_p``, ``log_value``, given by the caller, each at least 16 long), which
+        grow by doubling (no per-row copy); ``local_tgt`` (as long as ``e_tgt``) receives
+        the rows in local ids. Returns the lists (grown or not) and their lengths."""
         rows, n = s.shape
         # each row's start in moved (and moved_rest), nonzero (and nonzero_p), log_value
         starts = np.zeros((3, rows + 1), np.int64)
-        moved = np.empty(max(16, n), np.int64)
-        moved_rest = np.empty(max(16, n), s.dtype)
-        nonzero = np.empty(max(16, n), np.int64)
-        nonzero_p = np.empty(max(16, n), s.dtype)
         m = weights.shape[0]
         max_width = 0
         for j in range(n):
@@ -331,14 +331,10 @@ if numba is not None:
         # a call evaluates (its few high-gain ones) sit together, so their a P and dP share
         # cache lines (ids are labels: every sum runs over the same entries in the same
         # order). The batch's rows share one numbering.
-        local = Local(np.empty_like(e_tgt), np.full(m, m, e_tgt.dtype),
+        local = Local(local_tgt, np.full(m, m, e_tgt.dtype),
                       np.empty(m, e_tgt.dtype), np.empty(m, s.dtype), np.zeros(n, np.bool_),
                       np.zeros(n, np.int64), np.empty(max_width, np.int64))
         row_targets = np.zeros(rows, np.int64)
-        # Room for two passes of entries up front: a regrowth copies the whole log (B3's
-        # instance logs 1.26 passes per row; pages never written cost nothing).
-        log_value = np.empty(max(64, 2 * e_tgt.shape[0]), s.dtype)
-        lists = (moved, moved_rest, nonzero, nonzero_p, log_value)
         ends = (0, 0, 0, 0)  # moved, nonzero, log entries, local ids assigned
         for r in range(rows):
             row_noise = noise[r] if has_noise else noise[0]
@@ -352,7 +348,4 @@ if numba is not None:
             starts[0, r + 1] = ends[0]
             starts[1, r + 1] = ends[1]
             starts[2, r + 1] = ends[2]
-        moved, moved_rest, nonzero, nonzero_p, log_value = lists
-        return (moved[:ends[0]], moved_rest[:ends[0]], nonzero[:ends[1]], nonzero_p[:ends[1]],
-                log_value[:ends[2]], starts, local.e_tgt, local.target_of, local.row_end,
-                row_targets)
+        return (lists, ends[:3], starts, local.target_of, local.row_end, row_targets)

@@ -47,6 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from relax._kernels import workspace
 from relax.coverage import CoverageLayout
 from solvers._dcsg_forward import Local
 
@@ -145,6 +146,8 @@ class Partition:
         return int(self.capacity.shape[0])
 
 
+_LENT = ("dcsg moved", "dcsg moved_rest", "dcsg nonzero", "dcsg nonzero_p",
+         "dcsg log_value", "dcsg local_tgt", "dcsg weighted_miss")
 _NO_GROUPS = Partition(np.zeros(0, np.int64), np.zeros(0, np.float64))
 _NO_NOISE = np.zeros((1, 0, 0))  # never read (has_noise False); the kernels' type
 _TINY = {dtype: float(torch.finfo(dtype).tiny) for dtype in DTYPES}
@@ -180,7 +183,6 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     choice = np.empty((rows, k), np.int64)
     moved_end = np.empty((rows, k), np.int64)
     nonzero_end = np.empty((rows, k), np.int64)
-    miss = np.empty((rows, layout.weights.shape[0]), np_dtype)
     noise_np = (_NO_NOISE if noise is None
                 else noise.detach().to(torch.float64).reshape(rows, k, n + 1).numpy())
     tiny = _TINY[dtype]
@@ -189,16 +191,31 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     per_step = (rows, k, n) if grouped else (rows, 0, 0)
     rooms = np.zeros(per_step, np_dtype)
     dvals = np.zeros(per_step, np_dtype)
-    (moved, moved_rest, nonzero, nonzero_p, log_value, starts, local_tgt, target_of, row_end,
-     row_targets) = _forward_rows_kernel(
+    # The tape's lists and local ids in lent buffers (relax._kernels.workspace): fresh ones
+    # of this size are mapped per call, and their page faults cost up to a third of a
+    # flat-gain forward (a 30 MB undo log). The log starts with room for two passes of
+    # entries (a regrowth copies it; B3's instance logs 1.26 passes per row).
+    nnz, targets = layout.e_tgt.shape[0], layout.weights.shape[0]
+    taken = [workspace.take(name, size, dtype) for name, size, dtype in zip(
+        _LENT, (max(16, n), max(16, n), max(16, n), max(16, n), max(64, 2 * nnz), nnz,
+                rows * targets),
+        (np.int64, np_dtype, np.int64, np_dtype, np_dtype, layout.e_tgt.dtype, np_dtype),
+        strict=True)]
+    miss = taken[6][:rows * targets].reshape(rows, targets)
+    lists, ends, starts, target_of, row_end, row_targets = _forward_rows_kernel(
         layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, costs, 2.0 * lam,
         noise_np,
         noise is not None, float(tau), bool(hard), tiny, s, rest, stop_p, first, choice,
         moved_end, nonzero_end, miss, grouped, given.groups, given.capacity.astype(np_dtype),
-        rooms, dvals, bool(prefetch))
-    tape = FusedTape(rest, first, choice, stop_p, moved, moved_rest, moved_end, nonzero,
-                     nonzero_p, nonzero_end, log_value, starts, miss, local_tgt, target_of,
-                     row_end, row_targets, rooms, dvals, partition)
+        rooms, dvals, bool(prefetch), tuple(taken[:5]), taken[5])
+    moved, moved_rest, nonzero, nonzero_p, log_value = lists
+    local_tgt = taken[5][:nnz]
+    tape = FusedTape(rest, first, choice, stop_p, moved[:ends[0]], moved_rest[:ends[0]],
+                     moved_end, nonzero[:ends[1]], nonzero_p[:ends[1]], nonzero_end,
+                     log_value[:ends[2]], starts, miss, local_tgt, target_of, row_end,
+                     row_targets, rooms, dvals, partition)
+    for name, buffer in zip(_LENT, (*lists, taken[5], taken[6]), strict=True):
+        workspace.keep_until(tape, name, buffer)
     return torch.from_numpy(s), tape
 
 

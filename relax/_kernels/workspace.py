@@ -9,19 +9,35 @@ leave a call are therefore taken from buffers kept per thread and grown as neede
 Only CPU tensors use them: CUDA's caching allocator already reuses its blocks, and a
 second cache there would only hold memory. Nothing returned to a caller may be a scratch
 buffer; each name is used for one temporary at a time.
+
+Buffers that outlive a call (a tape the backward reads later) are *lent* instead
+(:func:`take`, :func:`keep_until`): the owner holds the buffer, and when the owner is
+freed the buffer returns to a shared pool (at most :data:`KEPT_PER_NAME` per name and
+dtype, the largest kept) for the next call to take, already mapped and large enough.
+:func:`clear` empties the pool too.
 """
 
 from __future__ import annotations
 
 import math
 import threading
+import weakref
 from typing import Any
 
+import numpy as np
 import torch
 
-__all__ = ["clear", "occurrences", "scratch"]
+__all__ = ["KEPT_PER_NAME", "clear", "keep_until", "occurrences", "scratch", "take"]
 
 _local = threading.local()
+
+KEPT_PER_NAME = 4  # lent buffers kept per (name, dtype) once their owners are freed
+
+# Shared, not per thread: an owner may be freed on another thread than the one that took
+# its buffer (a tape dropped by autograd's worker), so the pool takes a lock.
+_pool_lock = threading.Lock()
+_pool: dict[tuple[str, str], list[np.ndarray]] = {}
+_largest: dict[tuple[str, str], int] = {}  # the largest size given back, per key
 
 
 def scratch(name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
@@ -73,6 +89,39 @@ def occurrences(index: torch.Tensor, size: int) -> torch.Tensor:
             counts.index_fill_(0, index, 0)  # the buffer is all zeros between calls
 
 
+def take(name: str, size: int, dtype: Any) -> np.ndarray:
+    """A 1-d numpy buffer of ``dtype`` with at least ``size`` entries (contents
+    undefined): the smallest one in the pool that is large enough, else a new one as
+    large as the largest given back under ``name`` (a caller that grows its buffer then
+    starts at the size it last needed)."""
+    key = (name, np.dtype(dtype).str)
+    with _pool_lock:
+        free = _pool.get(key, [])
+        fitting = [i for i, b in enumerate(free) if b.shape[0] >= size]
+        if fitting:  # by position: arrays compare by value
+            return free.pop(min(fitting, key=lambda i: free[i].shape[0]))
+        size = max(size, _largest.get(key, 0))
+    return np.empty(size, dtype)
+
+
+def keep_until(owner: object, name: str, buffer: np.ndarray) -> None:
+    """Return ``buffer`` (1-d, as from :func:`take` or grown from it) to the pool under
+    ``name`` once ``owner`` is freed; ``owner`` must not hold it past that."""
+    weakref.finalize(owner, _give_back, (name, buffer.dtype.str), buffer)
+
+
+def _give_back(key: tuple[str, str], buffer: np.ndarray) -> None:
+    with _pool_lock:
+        free = _pool.setdefault(key, [])
+        free.append(buffer)
+        _largest[key] = max(_largest.get(key, 0), buffer.shape[0])
+        if len(free) > KEPT_PER_NAME:  # drop the smallest
+            free.pop(min(range(len(free)), key=lambda i: free[i].shape[0]))
+
+
 def clear() -> None:
-    """Release this thread's scratch buffers."""
+    """Release this thread's scratch buffers and the pool of lent buffers."""
     _local.__dict__.pop("buffers", None)
+    with _pool_lock:
+        _pool.clear()
+        _largest.clear()

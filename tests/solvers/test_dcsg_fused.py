@@ -271,3 +271,45 @@ def test_the_row_prefetch_changes_no_value(grouped):
         results.append((x, g))
     (x_on, g_on), (x_off, g_off) = results
     assert torch.equal(x_on, x_off) and torch.equal(g_on, g_off)
+
+
+def test_the_tape_lives_in_recycled_buffers_whose_old_contents_change_nothing():
+    # The tape's lists, local ids and a P are lent (relax._kernels.workspace): a freed
+    # tape's memory is the next forward's, whatever it holds. Filled with NaN and huge
+    # indices, the pool gives bitwise the values of fresh memory, forward and backward.
+    import gc
+
+    from relax._kernels import workspace
+
+    rng = np.random.default_rng(57)
+    problem, W = _instance(rng, 120, 400, 0.05, 9, batch=(3,))
+    W = W.float()
+    probe = torch.from_numpy(rng.standard_normal(W.shape)).float()
+    layout = problem.f.coverage_layout()
+
+    def run():
+        solver = make("dcsg", problem, noise=True, seed=5, fused=True)
+        w = W.clone().requires_grad_()
+        x = solver(w)
+        (g,) = torch.autograd.grad((x * probe).sum(), w)
+        return x.detach(), g  # the graph (and the tape in it) freed with x
+
+    workspace.clear()
+    x_fresh, g_fresh = run()
+    gc.collect()
+    pooled = [b for free in workspace._pool.values() for b in free]
+    assert len(pooled) == len(dcsg_fused._LENT)  # every lent buffer came back
+    for buffer in pooled:
+        buffer.fill(np.nan if buffer.dtype.kind == "f" else np.iinfo(buffer.dtype).max)
+    x_stale, g_stale = run()
+    assert torch.equal(x_stale, x_fresh) and torch.equal(g_stale, g_fresh)
+    # The next forward writes into a freed tape's memory, not into a live tape's.
+    _, tape = dcsg_fused.fused_forward(layout, W, problem.lam, 9, 0.1, False, None)
+    log = tape.log_value.base if tape.log_value.base is not None else tape.log_value
+    _, live = dcsg_fused.fused_forward(layout, W, problem.lam, 9, 0.1, False, None)
+    assert not np.shares_memory(live.log_value, log)
+    del tape, live
+    gc.collect()
+    _, again = dcsg_fused.fused_forward(layout, W, problem.lam, 9, 0.1, False, None)
+    assert np.shares_memory(again.log_value, log)
+    workspace.clear()

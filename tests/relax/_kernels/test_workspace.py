@@ -54,3 +54,73 @@ def test_scratch_buffers_are_per_thread() -> None:
     assert seen and seen[0] != mine
     workspace.clear()
     assert workspace.scratch("test.thread", (8,), like).numel() == 8
+
+
+class _Owner:
+    """Something a lent buffer can be kept with (weakref-able)."""
+
+
+def test_lent_buffers_return_to_the_pool_when_their_owner_is_freed() -> None:
+    import gc
+
+    import numpy as np
+
+    workspace.clear()
+    a = workspace.take("test.lent", 100, np.float32)
+    assert a.shape == (100,) and a.dtype == np.float32
+    owner = _Owner()
+    workspace.keep_until(owner, "test.lent", a)
+    # While the owner lives its buffer is not handed out again.
+    b = workspace.take("test.lent", 50, np.float32)
+    assert not np.shares_memory(a, b)
+    del owner
+    gc.collect()
+    c = workspace.take("test.lent", 80, np.float32)
+    assert c is a  # back from the pool: the smallest one that fits
+    # Another dtype or name never gets it; a larger request starts at the largest size
+    # given back under the name (a caller that grows its buffer starts where it ended).
+    assert workspace.take("test.lent", 10, np.float64).dtype == np.float64
+    for size in (300, 200):
+        keeper = _Owner()
+        workspace.keep_until(keeper, "test.lent", np.empty(size, np.float32))
+        del keeper
+    gc.collect()
+    assert workspace.take("test.lent", 250, np.float32).shape == (300,)
+    assert workspace.take("test.lent", 1000, np.float32).shape == (1000,)
+    assert workspace.take("test.lent", 10, np.float32).shape == (200,)  # the last one kept
+    assert workspace.take("test.lent", 10, np.float32).shape == (300,)  # new, the largest size
+    workspace.clear()
+    assert workspace.take("test.lent", 10, np.float32).shape == (10,)
+
+
+def test_the_pool_keeps_the_largest_buffers_per_name() -> None:
+    import gc
+
+    import numpy as np
+
+    workspace.clear()
+    owners = [_Owner() for _ in range(workspace.KEPT_PER_NAME + 2)]
+    for size, owner in enumerate(owners, start=1):
+        workspace.keep_until(owner, "test.kept", np.empty(size * 10, np.int64))
+    del owners, owner
+    gc.collect()
+    sizes = sorted(workspace.take("test.kept", 1, np.int64).shape[0]
+                   for _ in range(workspace.KEPT_PER_NAME))
+    assert sizes == [10 * s for s in range(3, workspace.KEPT_PER_NAME + 3)]
+    workspace.clear()
+
+
+def test_an_owner_freed_on_another_thread_returns_its_buffer() -> None:
+    import gc
+
+    import numpy as np
+
+    workspace.clear()
+    box = [_Owner()]
+    buffer = workspace.take("test.thread", 64, np.float64)
+    workspace.keep_until(box[0], "test.thread", buffer)
+    worker = threading.Thread(target=lambda: (box.clear(), gc.collect()))
+    worker.start()
+    worker.join()
+    assert workspace.take("test.thread", 64, np.float64) is buffer  # one pool for all threads
+    workspace.clear()
