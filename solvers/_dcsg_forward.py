@@ -21,7 +21,7 @@ try:
 except ImportError:  # pragma: no cover - numba is a dependency; the torch path remains
     numba = None
 
-__all__ = ["Local"]
+__all__ = ["Local", "new_local"]
 
 
 class Local(NamedTuple):
@@ -37,6 +37,21 @@ class Local(NamedTuple):
     mapped: np.ndarray  # (n,) bool: the rows written in local ids
     row_end: np.ndarray  # (n,) int64: one past the largest id in each mapped row
     fresh: np.ndarray  # (longest row,) int64 scratch: a row's positions without an id
+
+
+def new_local(e_ptr: np.ndarray, e_tgt: np.ndarray, targets: int, dtype: Any) -> Local:
+    """An empty numbering (no id assigned) for a layout with these rows and ``targets``
+    covered targets, its weights in ``dtype``.
+
+    Local ids follow the order in which rows are first read: the targets of the rows a
+    call evaluates (its few high-gain ones) sit together, so their ``a P`` and ``dP``
+    share cache lines. Ids are labels: every sum runs over the same entries in the same
+    order, whichever numbering a call gets."""
+    n = e_ptr.shape[0] - 1
+    widest = int(np.diff(e_ptr.astype(np.int64)).max()) if n else 0
+    return Local(np.empty_like(e_tgt), np.full(targets, targets, e_tgt.dtype),
+                 np.empty(targets, e_tgt.dtype), np.empty(targets, dtype),
+                 np.zeros(n, np.bool_), np.zeros(n, np.int64), np.empty(widest, np.int64))
 
 
 if numba is not None:
@@ -313,29 +328,20 @@ if numba is not None:
                              first: Any, choice: Any, moved_end: Any, nonzero_end: Any,
                              weighted_miss: Any, grouped: bool, groups: Any, capacity: Any,
                              rooms: Any, dvals: Any, prefetch: bool, lists: Any,
-                             local_tgt: Any) -> Any:
+                             local: Local, assigned: int) -> Any:
         """:func:`_forward_kernel` on every row of a batch, in one call (a call from
         Python costs more than a small row's work); the rows' tapes written one after the
         other into one set of ``lists`` (``moved``, ``moved_rest``, ``nonzero``,
         ``nonzero_p``, ``log_value``, given by the caller, each at least 16 long), which
-        grow by doubling (no per-row copy); ``local_tgt`` (as long as ``e_tgt``) receives
-        the rows in local ids. Returns the lists (grown or not) and their lengths."""
-        rows, n = s.shape
+        grow by doubling (no per-row copy). ``local``: the numbering, ``assigned`` ids
+        taken so far (:func:`new_local`); the rows it has not mapped yet get ids as they
+        are first read, and all rows of the batch share it. Returns the lists (grown or
+        not), their lengths and the ids assigned."""
+        rows = s.shape[0]
         # each row's start in moved (and moved_rest), nonzero (and nonzero_p), log_value
         starts = np.zeros((3, rows + 1), np.int64)
-        m = weights.shape[0]
-        max_width = 0
-        for j in range(n):
-            max_width = max(max_width, np.int64(e_ptr[j + 1] - e_ptr[j]))
-        # Local target ids in the order the rows first read them: the targets of the rows
-        # a call evaluates (its few high-gain ones) sit together, so their a P and dP share
-        # cache lines (ids are labels: every sum runs over the same entries in the same
-        # order). The batch's rows share one numbering.
-        local = Local(local_tgt, np.full(m, m, e_tgt.dtype),
-                      np.empty(m, e_tgt.dtype), np.empty(m, s.dtype), np.zeros(n, np.bool_),
-                      np.zeros(n, np.int64), np.empty(max_width, np.int64))
         row_targets = np.zeros(rows, np.int64)
-        ends = (0, 0, 0, 0)  # moved, nonzero, log entries, local ids assigned
+        ends = (0, 0, 0, assigned)  # moved, nonzero, log entries, local ids assigned
         for r in range(rows):
             row_noise = noise[r] if has_noise else noise[0]
             lists, ends = _forward_kernel(
@@ -348,4 +354,4 @@ if numba is not None:
             starts[0, r + 1] = ends[0]
             starts[1, r + 1] = ends[1]
             starts[2, r + 1] = ends[2]
-        return (lists, ends[:3], starts, local.target_of, local.row_end, row_targets)
+        return lists, ends, starts, row_targets

@@ -20,9 +20,11 @@ result to rounding:
   the supports of the steps before ``t``: its vector-Jacobian product is evaluated there.
 
 What remains is random access to ``a P`` and ``dP`` at the targets of a few high-gain
-rows, evaluated again and again. A call gives targets local ids in the order its rows
-first read them (:class:`Local`), so those rows' targets share cache lines. Ids are
-labels: every sum runs over the same entries in the same order, so results do not change.
+rows, evaluated again and again. Targets get local ids in the order rows are first read
+(:class:`Local`), so those rows' targets share cache lines; the numbering is kept per
+layout and extended by later calls (mapping a row costs a random pass over it: 16% of a
+B3 forward). Ids are labels: every sum runs over the same entries in the same order, so
+results do not change.
 
 Per step the kernels cost ``O(n)`` plus the entries of the moved, re-evaluated and
 supported coordinates. Sums are float64; ``s``, ``1 - s`` and ``p`` are rounded to the
@@ -42,14 +44,17 @@ submodular set functions", 1978 (the lazy bound).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import threading
+import weakref
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
 
 from relax._kernels import workspace
 from relax.coverage import CoverageLayout
-from solvers._dcsg_forward import Local
+from solvers._dcsg_forward import Local, new_local
 
 try:
     import numba
@@ -147,10 +152,38 @@ class Partition:
 
 
 _LENT = ("dcsg moved", "dcsg moved_rest", "dcsg nonzero", "dcsg nonzero_p",
-         "dcsg log_value", "dcsg local_tgt", "dcsg weighted_miss")
+         "dcsg log_value", "dcsg weighted_miss")
 _NO_GROUPS = Partition(np.zeros(0, np.int64), np.zeros(0, np.float64))
 _NO_NOISE = np.zeros((1, 0, 0))  # never read (has_noise False); the kernels' type
 _TINY = {dtype: float(torch.finfo(dtype).tiny) for dtype in DTYPES}
+
+
+@dataclass
+class _Numbering:
+    """A layout's local target ids, kept across calls (per working dtype): a call maps
+    only the rows no call has read before, and the numbering only grows (ids already
+    given and mapped rows never change), so a live tape's ids stay valid. One call at a
+    time extends it (``lock``); a concurrent call numbers its own."""
+
+    local: Local
+    assigned: int = 0
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+_NUMBERINGS: dict[tuple[int, str], _Numbering] = {}  # by (id(layout), dtype)
+_NUMBERINGS_LOCK = threading.Lock()
+
+
+def _numbering(layout: CoverageLayout, dtype: Any) -> _Numbering:
+    """``layout``'s numbering for ``dtype``, made on first use and dropped with it."""
+    key = (id(layout), np.dtype(dtype).str)
+    with _NUMBERINGS_LOCK:
+        numbering = _NUMBERINGS.get(key)
+        if numbering is None:
+            numbering = _NUMBERINGS[key] = _Numbering(new_local(
+                layout.e_ptr, layout.e_tgt, layout.weights.shape[0], dtype))
+            weakref.finalize(layout, _NUMBERINGS.pop, key, None)
+    return numbering
 
 
 def _check(w: torch.Tensor) -> None:
@@ -197,24 +230,32 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     # entries (a regrowth copies it; B3's instance logs 1.26 passes per row).
     nnz, targets = layout.e_tgt.shape[0], layout.weights.shape[0]
     taken = [workspace.take(name, size, dtype) for name, size, dtype in zip(
-        _LENT, (max(16, n), max(16, n), max(16, n), max(16, n), max(64, 2 * nnz), nnz,
-                rows * targets),
-        (np.int64, np_dtype, np.int64, np_dtype, np_dtype, layout.e_tgt.dtype, np_dtype),
+        _LENT, (max(16, n), max(16, n), max(16, n), max(16, n), max(64, 2 * nnz),
+                rows * targets), (np.int64, np_dtype, np.int64, np_dtype, np_dtype, np_dtype),
         strict=True)]
-    miss = taken[6][:rows * targets].reshape(rows, targets)
-    lists, ends, starts, target_of, row_end, row_targets = _forward_rows_kernel(
-        layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, costs, 2.0 * lam,
-        noise_np,
-        noise is not None, float(tau), bool(hard), tiny, s, rest, stop_p, first, choice,
-        moved_end, nonzero_end, miss, grouped, given.groups, given.capacity.astype(np_dtype),
-        rooms, dvals, bool(prefetch), tuple(taken[:5]), taken[5])
+    miss = taken[5][:rows * targets].reshape(rows, targets)
+    numbering = _numbering(layout, np_dtype)
+    kept = numbering.lock.acquire(blocking=False)  # else a call on another thread holds it
+    try:
+        local, assigned = ((numbering.local, numbering.assigned) if kept
+                           else (new_local(layout.e_ptr, layout.e_tgt, targets, np_dtype), 0))
+        lists, ends, starts, row_targets = _forward_rows_kernel(
+            layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, costs, 2.0 * lam,
+            noise_np, noise is not None, float(tau), bool(hard), tiny, s, rest, stop_p,
+            first, choice, moved_end, nonzero_end, miss, grouped, given.groups,
+            given.capacity.astype(np_dtype), rooms, dvals, bool(prefetch), tuple(taken[:5]),
+            local, assigned)
+        if kept:
+            numbering.assigned = int(ends[3])
+    finally:
+        if kept:
+            numbering.lock.release()
     moved, moved_rest, nonzero, nonzero_p, log_value = lists
-    local_tgt = taken[5][:nnz]
     tape = FusedTape(rest, first, choice, stop_p, moved[:ends[0]], moved_rest[:ends[0]],
                      moved_end, nonzero[:ends[1]], nonzero_p[:ends[1]], nonzero_end,
-                     log_value[:ends[2]], starts, miss, local_tgt, target_of, row_end,
-                     row_targets, rooms, dvals, partition)
-    for name, buffer in zip(_LENT, (*lists, taken[5], taken[6]), strict=True):
+                     log_value[:ends[2]], starts, miss, local.e_tgt, local.target_of,
+                     local.row_end, row_targets, rooms, dvals, partition)
+    for name, buffer in zip(_LENT, (*lists, taken[5]), strict=True):
         workspace.keep_until(tape, name, buffer)
     return torch.from_numpy(s), tape
 

@@ -313,3 +313,48 @@ def test_the_tape_lives_in_recycled_buffers_whose_old_contents_change_nothing():
     _, again = dcsg_fused.fused_forward(layout, W, problem.lam, 9, 0.1, False, None)
     assert np.shares_memory(again.log_value, log)
     workspace.clear()
+
+
+def test_the_kept_numbering_changes_no_value_and_keeps_live_tapes_valid():
+    # Local target ids persist per layout and dtype (dcsg_fused._numbering): a call maps
+    # only rows no call read before. Values are bitwise those of a fresh numbering, a tape
+    # stays valid while later calls extend the numbering, and a call that finds the
+    # numbering busy (another thread) numbers its own.
+    from solvers._dcsg_forward import new_local
+
+    rng = np.random.default_rng(58)
+    problem, W = _instance(rng, 150, 500, 0.04, 7, batch=(2,))
+    W = W.float()
+    probe = torch.from_numpy(rng.standard_normal(W.shape)).float()
+    layout = problem.f.coverage_layout()
+    other = W.flip(-1).contiguous()  # other costs: other rows evaluated, new ids
+
+    def both(w, tau=0.1):
+        s, tape = dcsg_fused.fused_forward(layout, w, problem.lam, 7, tau, False, None)
+        return s, tape
+
+    numbering = dcsg_fused._numbering(layout, np.float32)
+    assert numbering.assigned == 0
+    s_first, tape_first = both(W)
+    first_ids = numbering.assigned
+    assert 0 < first_ids <= layout.weights.shape[0]
+    s_other, _ = both(other, tau=0.5)  # extends the numbering
+    assert numbering.assigned > first_ids
+    g_first = dcsg_fused.fused_backward(layout, W, problem.lam, 0.1, False, tape_first, probe)
+    # The same calls on a fresh numbering (a new layout object: its own numbering).
+    fresh = type(layout)(**{name: getattr(layout, name).copy()
+                            for name in layout.__dataclass_fields__})
+    s_ref, tape_ref = dcsg_fused.fused_forward(fresh, W, problem.lam, 7, 0.1, False, None)
+    g_ref = dcsg_fused.fused_backward(fresh, W, problem.lam, 0.1, False, tape_ref, probe)
+    assert torch.equal(s_first, s_ref) and torch.equal(g_first, g_ref)
+    s_ref2, _ = dcsg_fused.fused_forward(fresh, other, problem.lam, 7, 0.5, False, None)
+    assert torch.equal(s_other, s_ref2)
+    # Busy: the call numbers its own and leaves the kept one as it was.
+    before = numbering.assigned
+    with numbering.lock:
+        s_busy, tape_busy = both(W)
+    assert numbering.assigned == before
+    assert not np.shares_memory(tape_busy.local_tgt, numbering.local.e_tgt)
+    g_busy = dcsg_fused.fused_backward(layout, W, problem.lam, 0.1, False, tape_busy, probe)
+    assert torch.equal(s_busy, s_ref) and torch.equal(g_busy, g_ref)
+    assert new_local(layout.e_ptr, layout.e_tgt, 5, np.float64).weights.dtype == np.float64
