@@ -44,8 +44,11 @@ submodular set functions", 1978 (the lazy bound).
 
 from __future__ import annotations
 
+import contextlib
+import os
 import threading
 import weakref
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -160,30 +163,48 @@ _TINY = {dtype: float(torch.finfo(dtype).tiny) for dtype in DTYPES}
 
 @dataclass
 class _Numbering:
-    """A layout's local target ids, kept across calls (per working dtype): a call maps
+    """Local target ids kept across calls on one layout (per working dtype): a call maps
     only the rows no call has read before, and the numbering only grows (ids already
     given and mapped rows never change), so a live tape's ids stay valid. One call at a
-    time extends it (``lock``); a concurrent call numbers its own."""
+    time extends it (``lock``)."""
 
     local: Local
     assigned: int = 0
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
-_NUMBERINGS: dict[tuple[int, str], _Numbering] = {}  # by (id(layout), dtype)
+# Per (id(layout), dtype), one numbering per call running at the same time (calls from
+# several Python threads: the kernels release the GIL), at most KEPT_NUMBERINGS.
+_NUMBERINGS: dict[tuple[int, str], list[_Numbering]] = {}
 _NUMBERINGS_LOCK = threading.Lock()
+KEPT_NUMBERINGS = max(2, os.cpu_count() or 1)
 
 
-def _numbering(layout: CoverageLayout, dtype: Any) -> _Numbering:
-    """``layout``'s numbering for ``dtype``, made on first use and dropped with it."""
+@contextlib.contextmanager
+def _numbered(layout: CoverageLayout, dtype: Any) -> Iterator[_Numbering]:
+    """A numbering for one call: a kept one of ``layout``'s that no other call holds
+    (made on first need, dropped with the layout), else, past :data:`KEPT_NUMBERINGS`
+    concurrent calls, a fresh one of its own."""
     key = (id(layout), np.dtype(dtype).str)
     with _NUMBERINGS_LOCK:
-        numbering = _NUMBERINGS.get(key)
-        if numbering is None:
-            numbering = _NUMBERINGS[key] = _Numbering(new_local(
-                layout.e_ptr, layout.e_tgt, layout.weights.shape[0], dtype))
+        kept = _NUMBERINGS.get(key)
+        if kept is None:
+            kept = _NUMBERINGS[key] = []
             weakref.finalize(layout, _NUMBERINGS.pop, key, None)
-    return numbering
+        numbering = next((x for x in kept if x.lock.acquire(blocking=False)), None)
+        if numbering is None and len(kept) < KEPT_NUMBERINGS:
+            numbering = _Numbering(new_local(layout.e_ptr, layout.e_tgt,
+                                             layout.weights.shape[0], dtype))
+            numbering.lock.acquire()
+            kept.append(numbering)
+    if numbering is None:
+        yield _Numbering(new_local(layout.e_ptr, layout.e_tgt, layout.weights.shape[0],
+                                   dtype))
+        return
+    try:
+        yield numbering
+    finally:
+        numbering.lock.release()
 
 
 def _check(w: torch.Tensor) -> None:
@@ -224,7 +245,7 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     per_step = (rows, k, n) if grouped else (rows, 0, 0)
     rooms = np.zeros(per_step, np_dtype)
     dvals = np.zeros(per_step, np_dtype)
-    # The tape's lists and local ids in lent buffers (relax._kernels.workspace): fresh ones
+    # The tape's lists and a P in lent buffers (relax._kernels.workspace): fresh ones
     # of this size are mapped per call, and their page faults cost up to a third of a
     # flat-gain forward (a 30 MB undo log). The log starts with room for two passes of
     # entries (a regrowth copies it; B3's instance logs 1.26 passes per row).
@@ -234,22 +255,15 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
                 rows * targets), (np.int64, np_dtype, np.int64, np_dtype, np_dtype, np_dtype),
         strict=True)]
     miss = taken[5][:rows * targets].reshape(rows, targets)
-    numbering = _numbering(layout, np_dtype)
-    kept = numbering.lock.acquire(blocking=False)  # else a call on another thread holds it
-    try:
-        local, assigned = ((numbering.local, numbering.assigned) if kept
-                           else (new_local(layout.e_ptr, layout.e_tgt, targets, np_dtype), 0))
+    with _numbered(layout, np_dtype) as numbering:
+        local = numbering.local
         lists, ends, starts, row_targets = _forward_rows_kernel(
             layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, costs, 2.0 * lam,
             noise_np, noise is not None, float(tau), bool(hard), tiny, s, rest, stop_p,
             first, choice, moved_end, nonzero_end, miss, grouped, given.groups,
             given.capacity.astype(np_dtype), rooms, dvals, bool(prefetch), tuple(taken[:5]),
-            local, assigned)
-        if kept:
-            numbering.assigned = int(ends[3])
-    finally:
-        if kept:
-            numbering.lock.release()
+            local, numbering.assigned)
+        numbering.assigned = int(ends[3])
     moved, moved_rest, nonzero, nonzero_p, log_value = lists
     tape = FusedTape(rest, first, choice, stop_p, moved[:ends[0]], moved_rest[:ends[0]],
                      moved_end, nonzero[:ends[1]], nonzero_p[:ends[1]], nonzero_end,

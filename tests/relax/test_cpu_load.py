@@ -73,14 +73,26 @@ def test_free_cores_keeps_a_reading_until_forgotten(tmp_path, monkeypatch):
 @pytest.mark.skipif(not os.path.exists("/proc/loadavg") or (os.cpu_count() or 1) < 2,
                     reason="needs Linux /proc and two cores")
 def test_a_busy_neighbour_is_seen():
-    """A real process spinning in Python is counted, this one's own threads are not."""
-    quiet = min(cpu_load.running_elsewhere() for _ in range(20))
+    """A real process spinning in Python is counted, this one's own threads are not.
+
+    Readings paired: the spinner paused, then running, 20 times. Other processes (a
+    sibling test worker) come and go between pairs, not within one, so the median
+    difference is the spinner alone."""
+    import signal
+    import statistics
+
     spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    differences = []
     try:
         time.sleep(0.3)  # started and spinning
-        seen = [cpu_load.running_elsewhere() for _ in range(20)]
+        for _ in range(20):
+            spinner.send_signal(signal.SIGSTOP)
+            os.waitpid(spinner.pid, os.WUNTRACED)  # stopped, not merely signalled
+            quiet = cpu_load.running_elsewhere()
+            spinner.send_signal(signal.SIGCONT)
+            time.sleep(0.02)  # running again
+            differences.append(cpu_load.running_elsewhere() - quiet)
     finally:
         spinner.kill()
         spinner.wait()
-    # it is runnable at every reading; other daemons may come and go
-    assert min(seen) >= quiet + 1
+    assert statistics.median(differences) >= 1

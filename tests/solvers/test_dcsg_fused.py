@@ -316,10 +316,10 @@ def test_the_tape_lives_in_recycled_buffers_whose_old_contents_change_nothing():
 
 
 def test_the_kept_numbering_changes_no_value_and_keeps_live_tapes_valid():
-    # Local target ids persist per layout and dtype (dcsg_fused._numbering): a call maps
+    # Local target ids persist per layout and dtype (dcsg_fused._numbered): a call maps
     # only rows no call read before. Values are bitwise those of a fresh numbering, a tape
     # stays valid while later calls extend the numbering, and a call that finds the
-    # numbering busy (another thread) numbers its own.
+    # numbering busy (another thread) takes another.
     from solvers._dcsg_forward import new_local
 
     rng = np.random.default_rng(58)
@@ -333,9 +333,8 @@ def test_the_kept_numbering_changes_no_value_and_keeps_live_tapes_valid():
         s, tape = dcsg_fused.fused_forward(layout, w, problem.lam, 7, tau, False, None)
         return s, tape
 
-    numbering = dcsg_fused._numbering(layout, np.float32)
-    assert numbering.assigned == 0
     s_first, tape_first = both(W)
+    (numbering,) = dcsg_fused._NUMBERINGS[(id(layout), np.dtype(np.float32).str)]
     first_ids = numbering.assigned
     assert 0 < first_ids <= layout.weights.shape[0]
     s_other, _ = both(other, tau=0.5)  # extends the numbering
@@ -349,12 +348,27 @@ def test_the_kept_numbering_changes_no_value_and_keeps_live_tapes_valid():
     assert torch.equal(s_first, s_ref) and torch.equal(g_first, g_ref)
     s_ref2, _ = dcsg_fused.fused_forward(fresh, other, problem.lam, 7, 0.5, False, None)
     assert torch.equal(s_other, s_ref2)
-    # Busy: the call numbers its own and leaves the kept one as it was.
+    # Busy: the call takes a second numbering and leaves the first as it was.
     before = numbering.assigned
     with numbering.lock:
         s_busy, tape_busy = both(W)
     assert numbering.assigned == before
+    assert len(dcsg_fused._NUMBERINGS[(id(layout), np.dtype(np.float32).str)]) == 2
     assert not np.shares_memory(tape_busy.local_tgt, numbering.local.e_tgt)
     g_busy = dcsg_fused.fused_backward(layout, W, problem.lam, 0.1, False, tape_busy, probe)
     assert torch.equal(s_busy, s_ref) and torch.equal(g_busy, g_ref)
     assert new_local(layout.e_ptr, layout.e_tgt, 5, np.float64).weights.dtype == np.float64
+
+
+def test_past_the_kept_numberings_a_call_numbers_its_own(monkeypatch):
+    rng = np.random.default_rng(60)
+    problem, W = _instance(rng, 60, 200, 0.08, 5, batch=(2,))
+    layout = problem.f.coverage_layout()
+    monkeypatch.setattr(dcsg_fused, "KEPT_NUMBERINGS", 1)
+    s_ref, _ = dcsg_fused.fused_forward(layout, W, problem.lam, 5, 0.2, False, None)
+    (kept,) = dcsg_fused._NUMBERINGS[(id(layout), np.dtype(np.float64).str)]
+    with kept.lock:  # held by "another call"
+        s, tape = dcsg_fused.fused_forward(layout, W, problem.lam, 5, 0.2, False, None)
+    assert len(dcsg_fused._NUMBERINGS[(id(layout), np.dtype(np.float64).str)]) == 1
+    assert not np.shares_memory(tape.local_tgt, kept.local.e_tgt)
+    assert torch.equal(s, s_ref)
