@@ -355,3 +355,34 @@ if numba is not None:
             starts[1, r + 1] = ends[1]
             starts[2, r + 1] = ends[2]
         return lists, ends, starts, row_targets
+
+    @_jit
+    def _forward_rows_fresh(e_ptr: Any, e_tgt: Any, weights: Any, singleton: Any,
+                            costs: Any, lam2: float, noise: Any, has_noise: bool, tau: float,
+                            hard: bool, tiny: float, s: Any, rest: Any, stop_p: Any,
+                            first: Any, choice: Any, moved_end: Any, nonzero_end: Any,
+                            weighted_miss: Any, grouped: bool, groups: Any, capacity: Any,
+                            rooms: Any, dvals: Any, prefetch: bool) -> Any:
+        """:func:`_forward_rows_kernel` with its lists and a fresh numbering made here: a
+        small call's twelve arrays unboxed from Python cost more (about 20 us) than
+        allocating them. Returns the lists cut to their lengths, the starts, the rows in
+        local ids, each id's target, each row's id end and the ids per row."""
+        n = e_ptr.shape[0] - 1
+        m = weights.shape[0]
+        widest = 0
+        for j in range(n):
+            widest = max(widest, np.int64(e_ptr[j + 1] - e_ptr[j]))
+        local = Local(np.empty_like(e_tgt), np.full(m, m, e_tgt.dtype),
+                      np.empty(m, e_tgt.dtype), np.empty(m, s.dtype), np.zeros(n, np.bool_),
+                      np.zeros(n, np.int64), np.empty(widest, np.int64))
+        lists = (np.empty(max(16, n), np.int64), np.empty(max(16, n), s.dtype),
+                 np.empty(max(16, n), np.int64), np.empty(max(16, n), s.dtype),
+                 np.empty(max(64, 2 * e_tgt.shape[0]), s.dtype))
+        lists, ends, starts, row_targets = _forward_rows_kernel(
+            e_ptr, e_tgt, weights, singleton, costs, lam2, noise, has_noise, tau, hard, tiny,
+            s, rest, stop_p, first, choice, moved_end, nonzero_end, weighted_miss, grouped,
+            groups, capacity, rooms, dvals, prefetch, lists, local, 0)
+        moved, moved_rest, nonzero, nonzero_p, log_value = lists
+        return (moved[:ends[0]], moved_rest[:ends[0]], nonzero[:ends[1]], nonzero_p[:ends[1]],
+                log_value[:ends[2]], starts, local.e_tgt, local.target_of, local.row_end,
+                row_targets)

@@ -66,7 +66,7 @@ except ImportError:  # pragma: no cover - numba is a dependency; the torch path 
 
 if numba is not None:
     from solvers._dcsg_backward import _backward_rows_kernel
-    from solvers._dcsg_forward import _forward_rows_kernel
+    from solvers._dcsg_forward import _forward_rows_fresh, _forward_rows_kernel
 
 __all__ = ["FusedTape", "Local", "Partition", "available", "fused_backward", "fused_forward"]
 
@@ -245,11 +245,26 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     per_step = (rows, k, n) if grouped else (rows, 0, 0)
     rooms = np.zeros(per_step, np_dtype)
     dvals = np.zeros(per_step, np_dtype)
+    nnz, targets = layout.e_tgt.shape[0], layout.weights.shape[0]
+    head = (layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, costs, 2.0 * lam,
+            noise_np, noise is not None, float(tau), bool(hard), tiny, s, rest, stop_p, first,
+            choice, moved_end, nonzero_end)
+    tail = (grouped, given.groups, given.capacity.astype(np_dtype), rooms, dvals,
+            bool(prefetch))
+    if max(2 * nnz, rows * targets) * np.dtype(np_dtype).itemsize < workspace.LENT_MIN_BYTES:
+        # A small call: its lists and a fresh numbering made in the kernel (unboxing them
+        # from Python would cost more than the call's work), no pool, no kept numbering.
+        miss = np.empty((rows, targets), np_dtype)
+        (moved, moved_rest, nonzero, nonzero_p, log_value, starts, local_tgt, target_of,
+         row_end, row_targets) = _forward_rows_fresh(*head, miss, *tail)
+        tape = FusedTape(rest, first, choice, stop_p, moved, moved_rest, moved_end, nonzero,
+                         nonzero_p, nonzero_end, log_value, starts, miss, local_tgt,
+                         target_of, row_end, row_targets, rooms, dvals, partition)
+        return torch.from_numpy(s), tape
     # The tape's lists and a P in lent buffers (relax._kernels.workspace): fresh ones
     # of this size are mapped per call, and their page faults cost up to a third of a
     # flat-gain forward (a 30 MB undo log). The log starts with room for two passes of
     # entries (a regrowth copies it; B3's instance logs 1.26 passes per row).
-    nnz, targets = layout.e_tgt.shape[0], layout.weights.shape[0]
     taken = [workspace.take(name, size, dtype) for name, size, dtype in zip(
         _LENT, (max(16, n), max(16, n), max(16, n), max(16, n), max(64, 2 * nnz),
                 rows * targets), (np.int64, np_dtype, np.int64, np_dtype, np_dtype, np_dtype),
@@ -258,11 +273,7 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     with _numbered(layout, np_dtype) as numbering:
         local = numbering.local
         lists, ends, starts, row_targets = _forward_rows_kernel(
-            layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, costs, 2.0 * lam,
-            noise_np, noise is not None, float(tau), bool(hard), tiny, s, rest, stop_p,
-            first, choice, moved_end, nonzero_end, miss, grouped, given.groups,
-            given.capacity.astype(np_dtype), rooms, dvals, bool(prefetch), tuple(taken[:5]),
-            local, numbering.assigned)
+            *head, miss, *tail, tuple(taken[:5]), local, numbering.assigned)
         numbering.assigned = int(ends[3])
     moved, moved_rest, nonzero, nonzero_p, log_value = lists
     tape = FusedTape(rest, first, choice, stop_p, moved[:ends[0]], moved_rest[:ends[0]],

@@ -14,6 +14,8 @@ Buffers that outlive a call (a tape the backward reads later) are *lent* instead
 (:func:`take`, :func:`keep_until`): the owner holds the buffer, and when the owner is
 freed the buffer returns to a shared pool (at most :data:`KEPT_PER_NAME` per name and
 dtype, the largest kept) for the next call to take, already mapped and large enough.
+Buffers under :data:`LENT_MIN_BYTES` are plain arrays: the allocator reuses blocks that
+small without page faults, and a pool round trip costs about 5 us per buffer.
 :func:`clear` empties the pool too.
 """
 
@@ -32,6 +34,7 @@ __all__ = ["KEPT_PER_NAME", "clear", "keep_until", "occurrences", "scratch", "ta
 _local = threading.local()
 
 KEPT_PER_NAME = 4  # lent buffers kept per (name, dtype) once their owners are freed
+LENT_MIN_BYTES = 1 << 18  # smaller requests get a plain array, never pooled
 
 # Shared, not per thread: an owner may be freed on another thread than the one that took
 # its buffer (a tape dropped by autograd's worker), so the pool takes a lock.
@@ -93,8 +96,11 @@ def take(name: str, size: int, dtype: Any) -> np.ndarray:
     """A 1-d numpy buffer of ``dtype`` with at least ``size`` entries (contents
     undefined): the smallest one in the pool that is large enough, else a new one as
     large as the largest given back under ``name`` (a caller that grows its buffer then
-    starts at the size it last needed)."""
+    starts at the size it last needed). Under :data:`LENT_MIN_BYTES` a plain new array
+    (only where no larger one was given back under ``name``)."""
     key = (name, np.dtype(dtype).str)
+    if size * np.dtype(dtype).itemsize < LENT_MIN_BYTES and key not in _largest:
+        return np.empty(size, dtype)
     with _pool_lock:
         free = _pool.get(key, [])
         fitting = [i for i, b in enumerate(free) if b.shape[0] >= size]
@@ -106,8 +112,10 @@ def take(name: str, size: int, dtype: Any) -> np.ndarray:
 
 def keep_until(owner: object, name: str, buffer: np.ndarray) -> None:
     """Return ``buffer`` (1-d, as from :func:`take` or grown from it) to the pool under
-    ``name`` once ``owner`` is freed; ``owner`` must not hold it past that."""
-    weakref.finalize(owner, _give_back, (name, buffer.dtype.str), buffer)
+    ``name`` once ``owner`` is freed; ``owner`` must not hold it past that. Buffers under
+    :data:`LENT_MIN_BYTES` are left to the allocator."""
+    if buffer.nbytes >= LENT_MIN_BYTES:
+        weakref.finalize(owner, _give_back, (name, buffer.dtype.str), buffer)
 
 
 def _give_back(key: tuple[str, str], buffer: np.ndarray) -> None:

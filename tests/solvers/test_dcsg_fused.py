@@ -273,7 +273,7 @@ def test_the_row_prefetch_changes_no_value(grouped):
     assert torch.equal(x_on, x_off) and torch.equal(g_on, g_off)
 
 
-def test_the_tape_lives_in_recycled_buffers_whose_old_contents_change_nothing():
+def test_the_tape_lives_in_recycled_buffers_whose_old_contents_change_nothing(monkeypatch):
     # The tape's lists, local ids and a P are lent (relax._kernels.workspace): a freed
     # tape's memory is the next forward's, whatever it holds. Filled with NaN and huge
     # indices, the pool gives bitwise the values of fresh memory, forward and backward.
@@ -281,6 +281,7 @@ def test_the_tape_lives_in_recycled_buffers_whose_old_contents_change_nothing():
 
     from relax._kernels import workspace
 
+    monkeypatch.setattr(workspace, "LENT_MIN_BYTES", 0)  # this small instance lent as well
     rng = np.random.default_rng(57)
     problem, W = _instance(rng, 120, 400, 0.05, 9, batch=(3,))
     W = W.float()
@@ -315,13 +316,15 @@ def test_the_tape_lives_in_recycled_buffers_whose_old_contents_change_nothing():
     workspace.clear()
 
 
-def test_the_kept_numbering_changes_no_value_and_keeps_live_tapes_valid():
+def test_the_kept_numbering_changes_no_value_and_keeps_live_tapes_valid(monkeypatch):
     # Local target ids persist per layout and dtype (dcsg_fused._numbered): a call maps
     # only rows no call read before. Values are bitwise those of a fresh numbering, a tape
     # stays valid while later calls extend the numbering, and a call that finds the
     # numbering busy (another thread) takes another.
+    from relax._kernels import workspace
     from solvers._dcsg_forward import new_local
 
+    monkeypatch.setattr(workspace, "LENT_MIN_BYTES", 0)  # the lent path at this size
     rng = np.random.default_rng(58)
     problem, W = _instance(rng, 150, 500, 0.04, 7, batch=(2,))
     W = W.float()
@@ -361,6 +364,9 @@ def test_the_kept_numbering_changes_no_value_and_keeps_live_tapes_valid():
 
 
 def test_past_the_kept_numberings_a_call_numbers_its_own(monkeypatch):
+    from relax._kernels import workspace
+
+    monkeypatch.setattr(workspace, "LENT_MIN_BYTES", 0)
     rng = np.random.default_rng(60)
     problem, W = _instance(rng, 60, 200, 0.08, 5, batch=(2,))
     layout = problem.f.coverage_layout()
@@ -372,3 +378,23 @@ def test_past_the_kept_numberings_a_call_numbers_its_own(monkeypatch):
     assert len(dcsg_fused._NUMBERINGS[(id(layout), np.dtype(np.float64).str)]) == 1
     assert not np.shares_memory(tape.local_tgt, kept.local.e_tgt)
     assert torch.equal(s, s_ref)
+
+
+def test_small_and_lent_calls_give_bitwise_the_same_values(monkeypatch):
+    # Under workspace.LENT_MIN_BYTES a call makes its lists and numbering in the kernel
+    # (_forward_rows_fresh); above it they are lent and kept. Same values either way.
+    from relax._kernels import workspace
+
+    rng = np.random.default_rng(61)
+    problem, W = _instance(rng, 80, 250, 0.07, 6, batch=(3,))
+    W = W.float()
+    probe = torch.from_numpy(rng.standard_normal(W.shape)).float()
+    out = []
+    for threshold in (1 << 40, 0):
+        monkeypatch.setattr(workspace, "LENT_MIN_BYTES", threshold)
+        solver = make("dcsg", problem, seed=2, fused=True)
+        w = W.clone().requires_grad_()
+        x = solver(w)
+        (g,) = torch.autograd.grad((x * probe).sum(), w)
+        out.append((x, g))
+    assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1])

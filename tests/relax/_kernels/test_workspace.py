@@ -60,11 +60,12 @@ class _Owner:
     """Something a lent buffer can be kept with (weakref-able)."""
 
 
-def test_lent_buffers_return_to_the_pool_when_their_owner_is_freed() -> None:
+def test_lent_buffers_return_to_the_pool_when_their_owner_is_freed(monkeypatch) -> None:
     import gc
 
     import numpy as np
 
+    monkeypatch.setattr(workspace, "LENT_MIN_BYTES", 0)  # small sizes, pooled all the same
     workspace.clear()
     a = workspace.take("test.lent", 100, np.float32)
     assert a.shape == (100,) and a.dtype == np.float32
@@ -93,11 +94,12 @@ def test_lent_buffers_return_to_the_pool_when_their_owner_is_freed() -> None:
     assert workspace.take("test.lent", 10, np.float32).shape == (10,)
 
 
-def test_the_pool_keeps_the_largest_buffers_per_name() -> None:
+def test_the_pool_keeps_the_largest_buffers_per_name(monkeypatch) -> None:
     import gc
 
     import numpy as np
 
+    monkeypatch.setattr(workspace, "LENT_MIN_BYTES", 0)
     workspace.clear()
     owners = [_Owner() for _ in range(workspace.KEPT_PER_NAME + 2)]
     for size, owner in enumerate(owners, start=1):
@@ -110,11 +112,12 @@ def test_the_pool_keeps_the_largest_buffers_per_name() -> None:
     workspace.clear()
 
 
-def test_an_owner_freed_on_another_thread_returns_its_buffer() -> None:
+def test_an_owner_freed_on_another_thread_returns_its_buffer(monkeypatch) -> None:
     import gc
 
     import numpy as np
 
+    monkeypatch.setattr(workspace, "LENT_MIN_BYTES", 0)
     workspace.clear()
     box = [_Owner()]
     buffer = workspace.take("test.thread", 64, np.float64)
@@ -123,4 +126,26 @@ def test_an_owner_freed_on_another_thread_returns_its_buffer() -> None:
     worker.start()
     worker.join()
     assert workspace.take("test.thread", 64, np.float64) is buffer  # one pool for all threads
+    workspace.clear()
+
+
+def test_small_buffers_are_plain_arrays_never_pooled() -> None:
+    import gc
+
+    import numpy as np
+
+    workspace.clear()
+    small = workspace.LENT_MIN_BYTES // 8 - 1  # float64 entries just under the threshold
+    owner = _Owner()
+    buffer = workspace.take("test.small", small, np.float64)
+    workspace.keep_until(owner, "test.small", buffer)
+    del owner
+    gc.collect()
+    assert workspace.take("test.small", small, np.float64) is not buffer
+    large = workspace.take("test.small", small + 1, np.float64)  # at the threshold: lent
+    owner = _Owner()
+    workspace.keep_until(owner, "test.small", large)
+    del owner
+    gc.collect()
+    assert workspace.take("test.small", small + 1, np.float64) is large
     workspace.clear()
