@@ -8,9 +8,9 @@ index lines arrive only when the loop reaches them, and its gathers wait on them
 Requesting the next row's lines while the current one is summed overlaps that wait: over
 B3's incidence (10^6 entries), the backward's gather (of (P, dP) pairs at the time) on 7%
 of the rows in random order cost 2.0 SpMV per pass without it and 1.3 with it in an ad-hoc
-measurement (bench B3 measures the kernels that use it). Where the index array sits in cache the hint
-only costs instructions, so the kernels ask for it from ``tuning.prefetch_min_entries``
-incidences on (bench B5, cut-off "prefetch").
+measurement (bench B3 measures the kernels that use it). Where the index array sits in
+cache the hint only costs instructions, so the kernels ask for it from
+``tuning.prefetch_min_entries`` incidences on (bench B5, cut-off "prefetch").
 
 Reference: the LLVM Language Reference Manual, ``llvm.prefetch``.
 """
