@@ -47,11 +47,7 @@ def new_local(e_ptr: np.ndarray, e_tgt: np.ndarray, targets: int, dtype: Any) ->
     call evaluates (its few high-gain ones) sit together, so their ``a P`` and ``dP``
     share cache lines. Ids are labels: every sum runs over the same entries in the same
     order, whichever numbering a call gets."""
-    n = e_ptr.shape[0] - 1
-    widest = int(np.diff(e_ptr.astype(np.int64)).max()) if n else 0
-    return Local(np.empty_like(e_tgt), np.full(targets, targets, e_tgt.dtype),
-                 np.empty(targets, e_tgt.dtype), np.empty(targets, dtype),
-                 np.zeros(n, np.bool_), np.zeros(n, np.int64), np.empty(widest, np.int64))
+    return _new_local(e_ptr, e_tgt, targets, np.empty(0, dtype))
 
 
 if numba is not None:
@@ -100,6 +96,17 @@ if numba is not None:
         local.row_end[j] = largest + 1
         local.mapped[j] = True
         return assigned + count
+
+    @_jit
+    def _new_local(e_ptr: Any, e_tgt: Any, targets: int, like: Any) -> Local:
+        """:func:`new_local`, its weights in ``like``'s dtype."""
+        n = e_ptr.shape[0] - 1
+        widest = 0
+        for j in range(n):
+            widest = max(widest, np.int64(e_ptr[j + 1] - e_ptr[j]))
+        return Local(np.empty_like(e_tgt), np.full(targets, targets, e_tgt.dtype),
+                     np.empty(targets, e_tgt.dtype), np.empty(targets, like.dtype),
+                     np.zeros(n, np.bool_), np.zeros(n, np.int64), np.empty(widest, np.int64))
 
     @_jit
     def _penalty(costs: Any, lam2: float) -> Any:
@@ -368,13 +375,7 @@ if numba is not None:
         allocating them. Returns the lists cut to their lengths, the starts, the rows in
         local ids, each id's target, each row's id end and the ids per row."""
         n = e_ptr.shape[0] - 1
-        m = weights.shape[0]
-        widest = 0
-        for j in range(n):
-            widest = max(widest, np.int64(e_ptr[j + 1] - e_ptr[j]))
-        local = Local(np.empty_like(e_tgt), np.full(m, m, e_tgt.dtype),
-                      np.empty(m, e_tgt.dtype), np.empty(m, s.dtype), np.zeros(n, np.bool_),
-                      np.zeros(n, np.int64), np.empty(widest, np.int64))
+        local = _new_local(e_ptr, e_tgt, weights.shape[0], s)
         lists = (np.empty(max(16, n), np.int64), np.empty(max(16, n), s.dtype),
                  np.empty(max(16, n), np.int64), np.empty(max(16, n), s.dtype),
                  np.empty(max(64, 2 * e_tgt.shape[0]), s.dtype))

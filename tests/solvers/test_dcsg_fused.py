@@ -273,6 +273,18 @@ def test_the_row_prefetch_changes_no_value(grouped):
     assert torch.equal(x_on, x_off) and torch.equal(g_on, g_off)
 
 
+def _lent_instance(monkeypatch, seed, n, m, density, k, rows):
+    """A small float32 instance, its probe and layout, with the lent path on at its size
+    (workspace.LENT_MIN_BYTES at 0)."""
+    from relax._kernels import workspace
+
+    monkeypatch.setattr(workspace, "LENT_MIN_BYTES", 0)
+    rng = np.random.default_rng(seed)
+    problem, W = _instance(rng, n, m, density, k, batch=(rows,))
+    probe = torch.from_numpy(rng.standard_normal(W.shape)).float()
+    return problem, W.float(), probe, problem.f.coverage_layout()
+
+
 def test_the_tape_lives_in_recycled_buffers_whose_old_contents_change_nothing(monkeypatch):
     # The tape's lists, local ids and a P are lent (relax._kernels.workspace): a freed
     # tape's memory is the next forward's, whatever it holds. Filled with NaN and huge
@@ -281,12 +293,7 @@ def test_the_tape_lives_in_recycled_buffers_whose_old_contents_change_nothing(mo
 
     from relax._kernels import workspace
 
-    monkeypatch.setattr(workspace, "LENT_MIN_BYTES", 0)  # this small instance lent as well
-    rng = np.random.default_rng(57)
-    problem, W = _instance(rng, 120, 400, 0.05, 9, batch=(3,))
-    W = W.float()
-    probe = torch.from_numpy(rng.standard_normal(W.shape)).float()
-    layout = problem.f.coverage_layout()
+    problem, W, probe, layout = _lent_instance(monkeypatch, 57, 120, 400, 0.05, 9, 3)
 
     def run():
         solver = make("dcsg", problem, noise=True, seed=5, fused=True)
@@ -321,15 +328,9 @@ def test_the_kept_numbering_changes_no_value_and_keeps_live_tapes_valid(monkeypa
     # only rows no call read before. Values are bitwise those of a fresh numbering, a tape
     # stays valid while later calls extend the numbering, and a call that finds the
     # numbering busy (another thread) takes another.
-    from relax._kernels import workspace
     from solvers._dcsg_forward import new_local
 
-    monkeypatch.setattr(workspace, "LENT_MIN_BYTES", 0)  # the lent path at this size
-    rng = np.random.default_rng(58)
-    problem, W = _instance(rng, 150, 500, 0.04, 7, batch=(2,))
-    W = W.float()
-    probe = torch.from_numpy(rng.standard_normal(W.shape)).float()
-    layout = problem.f.coverage_layout()
+    problem, W, probe, layout = _lent_instance(monkeypatch, 58, 150, 500, 0.04, 7, 2)
     other = W.flip(-1).contiguous()  # other costs: other rows evaluated, new ids
 
     def both(w, tau=0.1):
