@@ -88,7 +88,11 @@ class FusedTape:
     ``moved`` / ``moved_rest``, ``nonzero`` / ``nonzero_p`` and ``log_value`` starts at
     ``starts[0, r]``, ``starts[1, r]`` and ``starts[2, r]``, its steps' ends relative to
     that start in ``moved_end[r]`` and ``nonzero_end[r]``. :meth:`rests` and
-    :meth:`probs` give the dense per-step arrays."""
+    :meth:`probs` give the dense per-step arrays.
+
+    Above ``relax._kernels.workspace.LENT_MIN_BYTES`` the lists and ``weighted_miss`` are
+    views of lent buffers, which return to the pool when the tape is freed: copy what you
+    keep beyond the tape."""
 
     rest: np.ndarray  # (R, n) working dtype: 1 - s after the last step
     first: np.ndarray  # (R, n) int64: the first step with p_j > 0 (k where none)
