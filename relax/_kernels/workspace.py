@@ -21,6 +21,7 @@ small without page faults, and a pool round trip costs about 5 us per buffer.
 
 from __future__ import annotations
 
+import collections
 import math
 import threading
 import weakref
@@ -37,10 +38,14 @@ KEPT_PER_NAME = 4  # lent buffers kept per (name, dtype) once their owners are f
 LENT_MIN_BYTES = 1 << 18  # smaller requests get a plain array, never pooled
 
 # Shared, not per thread: an owner may be freed on another thread than the one that took
-# its buffer (a tape dropped by autograd's worker), so the pool takes a lock.
+# its buffer (a tape dropped by autograd's worker), so the pool takes a lock. A returned
+# buffer is queued first (deque.append is atomic) and filed under the lock only where the
+# lock is free: the garbage collector can run an owner's finalizer inside take() on the
+# thread that holds it, and waiting there would never end.
 _pool_lock = threading.Lock()
 _pool: dict[tuple[str, str], list[np.ndarray]] = {}
 _largest: dict[tuple[str, str], int] = {}  # the largest size given back, per key
+_returned: collections.deque[tuple[tuple[str, str], np.ndarray]] = collections.deque()
 
 
 def scratch(name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
@@ -102,6 +107,7 @@ def take(name: str, size: int, dtype: Any) -> np.ndarray:
     if size * np.dtype(dtype).itemsize < LENT_MIN_BYTES and key not in _largest:
         return np.empty(size, dtype)
     with _pool_lock:
+        _file_returned()
         free = _pool.get(key, [])
         fitting = [i for i, b in enumerate(free) if b.shape[0] >= size]
         if fitting:  # by position: arrays compare by value
@@ -119,7 +125,21 @@ def keep_until(owner: object, name: str, buffer: np.ndarray) -> None:
 
 
 def _give_back(key: tuple[str, str], buffer: np.ndarray) -> None:
-    with _pool_lock:
+    """An owner's finalizer: queue ``buffer``, and file the queue if the lock is free
+    (never wait for it, see ``_returned``)."""
+    _returned.append((key, buffer))
+    if _pool_lock.acquire(blocking=False):
+        try:
+            _file_returned()
+        finally:
+            _pool_lock.release()
+
+
+def _file_returned() -> None:
+    """Move the queued buffers into the pool (the lock held), the largest
+    :data:`KEPT_PER_NAME` kept per key."""
+    while _returned:
+        key, buffer = _returned.popleft()
         free = _pool.setdefault(key, [])
         free.append(buffer)
         _largest[key] = max(_largest.get(key, 0), buffer.shape[0])
@@ -131,5 +151,6 @@ def clear() -> None:
     """Release this thread's scratch buffers and the pool of lent buffers."""
     _local.__dict__.pop("buffers", None)
     with _pool_lock:
+        _returned.clear()
         _pool.clear()
         _largest.clear()

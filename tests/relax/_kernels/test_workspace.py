@@ -149,3 +149,23 @@ def test_small_buffers_are_plain_arrays_never_pooled() -> None:
     gc.collect()
     assert workspace.take("test.small", small + 1, np.float64) is large
     workspace.clear()
+
+
+def test_a_finalizer_inside_take_never_waits_for_the_pool(monkeypatch) -> None:
+    # The garbage collector may free an owner (and run its finalizer) while this thread
+    # holds the pool's lock inside take(): the buffer is queued, filed by the next take.
+    import numpy as np
+
+    monkeypatch.setattr(workspace, "LENT_MIN_BYTES", 0)
+    workspace.clear()
+    buffer = np.empty(32, np.float32)
+    with workspace._pool_lock:  # as inside take()
+        done = threading.Event()
+        worker = threading.Thread(
+            target=lambda: (workspace._give_back(("test.gc", "<f4"), buffer), done.set()))
+        worker.start()
+        assert done.wait(5)  # returned at once, not blocked
+        workspace._give_back(("test.gc", "<f4"), np.empty(16, np.float32))  # same thread
+    worker.join()
+    assert workspace.take("test.gc", 20, np.float32) is buffer  # filed by this take
+    workspace.clear()
