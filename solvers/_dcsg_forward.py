@@ -21,7 +21,7 @@ try:
 except ImportError:  # pragma: no cover - numba is a dependency; the torch path remains
     numba = None
 
-__all__ = ["Local", "new_local"]
+__all__ = ["Local", "list_lengths", "new_local"]
 
 
 class Local(NamedTuple):
@@ -39,6 +39,14 @@ class Local(NamedTuple):
     fresh: np.ndarray  # (longest row,) int64 scratch: a row's positions without an id
 
 
+def list_lengths(n: int, nnz: int) -> tuple[int, int]:
+    """The tape lists' starting lengths for ``n`` elements and ``nnz`` incidences: the
+    per-step lists (``moved``, ``nonzero`` and their values) ``n``, the undo log two passes
+    of entries (a regrowth copies it; B3's instance logs 1.26 passes per row). All grow by
+    doubling from there."""
+    return max(16, n), max(64, 2 * nnz)
+
+
 def new_local(e_ptr: np.ndarray, e_tgt: np.ndarray, targets: int, dtype: Any) -> Local:
     """An empty numbering (no id assigned) for a layout with these rows and ``targets``
     covered targets, its weights in ``dtype``.
@@ -52,6 +60,7 @@ def new_local(e_ptr: np.ndarray, e_tgt: np.ndarray, targets: int, dtype: Any) ->
 
 if numba is not None:
     _jit = numba.njit(cache=True, nogil=True)
+    _list_lengths = _jit(list_lengths)
     # Sums may be reordered (vectorized gathers); nothing else is relaxed.
     _jit_sums = numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
 
@@ -374,11 +383,10 @@ if numba is not None:
         small call's twelve arrays unboxed from Python cost more (about 20 us) than
         allocating them. Returns the lists cut to their lengths, the starts, the rows in
         local ids, each id's target, each row's id end and the ids per row."""
-        n = e_ptr.shape[0] - 1
         local = _new_local(e_ptr, e_tgt, weights.shape[0], s)
-        lists = (np.empty(max(16, n), np.int64), np.empty(max(16, n), s.dtype),
-                 np.empty(max(16, n), np.int64), np.empty(max(16, n), s.dtype),
-                 np.empty(max(64, 2 * e_tgt.shape[0]), s.dtype))
+        steps, log = _list_lengths(e_ptr.shape[0] - 1, e_tgt.shape[0])
+        lists = (np.empty(steps, np.int64), np.empty(steps, s.dtype), np.empty(steps, np.int64),
+                 np.empty(steps, s.dtype), np.empty(log, s.dtype))
         lists, ends, starts, row_targets = _forward_rows_kernel(
             e_ptr, e_tgt, weights, singleton, costs, lam2, noise, has_noise, tau, hard, tiny,
             s, rest, stop_p, first, choice, moved_end, nonzero_end, weighted_miss, grouped,

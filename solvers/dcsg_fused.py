@@ -57,7 +57,7 @@ import torch
 
 from relax._kernels import workspace
 from relax.coverage import CoverageLayout
-from solvers._dcsg_forward import Local, new_local
+from solvers._dcsg_forward import Local, list_lengths, new_local
 
 try:
     import numba
@@ -249,13 +249,14 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
     per_step = (rows, k, n) if grouped else (rows, 0, 0)
     rooms = np.zeros(per_step, np_dtype)
     dvals = np.zeros(per_step, np_dtype)
-    nnz, targets = layout.e_tgt.shape[0], layout.weights.shape[0]
+    targets = layout.weights.shape[0]
+    steps, log = list_lengths(n, layout.e_tgt.shape[0])
     head = (layout.e_ptr, layout.e_tgt, layout.weights, layout.singleton, costs, 2.0 * lam,
             noise_np, noise is not None, float(tau), bool(hard), tiny, s, rest, stop_p, first,
             choice, moved_end, nonzero_end)
     tail = (grouped, given.groups, given.capacity.astype(np_dtype), rooms, dvals,
             bool(prefetch))
-    if max(2 * nnz, rows * targets) * np.dtype(np_dtype).itemsize < workspace.LENT_MIN_BYTES:
+    if max(log, rows * targets) * np.dtype(np_dtype).itemsize < workspace.LENT_MIN_BYTES:
         # A small call: its lists and a fresh numbering made in the kernel (unboxing them
         # from Python would cost more than the call's work), no pool, no kept numbering.
         miss = np.empty((rows, targets), np_dtype)
@@ -267,12 +268,10 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
         return torch.from_numpy(s), tape
     # The tape's lists and a P in lent buffers (relax._kernels.workspace): fresh ones
     # of this size are mapped per call, and their page faults cost up to a third of a
-    # flat-gain forward (a 30 MB undo log). The log starts with room for two passes of
-    # entries (a regrowth copies it; B3's instance logs 1.26 passes per row).
+    # flat-gain forward (a 30 MB undo log).
     taken = [workspace.take(name, size, dtype) for name, size, dtype in zip(
-        _LENT, (max(16, n), max(16, n), max(16, n), max(16, n), max(64, 2 * nnz),
-                rows * targets), (np.int64, np_dtype, np.int64, np_dtype, np_dtype, np_dtype),
-        strict=True)]
+        _LENT, (steps, steps, steps, steps, log, rows * targets),
+        (np.int64, np_dtype, np.int64, np_dtype, np_dtype, np_dtype), strict=True)]
     miss = taken[5][:rows * targets].reshape(rows, targets)
     with _numbered(layout, np_dtype) as numbering:
         local = numbering.local

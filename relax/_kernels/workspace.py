@@ -103,8 +103,9 @@ def take(name: str, size: int, dtype: Any) -> np.ndarray:
     large as the largest given back under ``name`` (a caller that grows its buffer then
     starts at the size it last needed). Under :data:`LENT_MIN_BYTES` a plain new array
     (only where no larger one was given back under ``name``)."""
-    key = (name, np.dtype(dtype).str)
-    if size * np.dtype(dtype).itemsize < LENT_MIN_BYTES and key not in _largest:
+    kind = np.dtype(dtype)
+    key = (name, kind.str)
+    if size * kind.itemsize < LENT_MIN_BYTES and key not in _largest:
         return np.empty(size, dtype)
     with _pool_lock:
         _file_returned()
