@@ -162,10 +162,14 @@ class WeightedCoverage(_TargetProducts):
             e_tgt = segments.positions(by_e.index).numpy()
             owner = np.repeat(np.arange(self._n), by_e.count.numpy())
             singleton = np.bincount(owner, weights=weights[e_tgt], minlength=self._n)
+            # exact in float64 below 2^53 entries
+            reach = np.bincount(owner, weights=np.diff(t_ptr)[e_tgt],
+                                minlength=self._n).astype(np.int64)
             self._lazy["coverage_layout"] = CoverageLayout(
                 e_ptr=e_ptr.astype(np.uint64), e_tgt=index_array(e_tgt, len(covered)),
                 t_ptr=t_ptr.astype(np.uint64), t_el=index_array(by_t.index.numpy(), self._n),
-                weights=weights, singleton=np.ascontiguousarray(singleton, np.float64))
+                weights=weights, singleton=np.ascontiguousarray(singleton, np.float64),
+                reach=reach)
         return self._lazy["coverage_layout"]
 
     def _plan(self, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device

@@ -61,15 +61,8 @@ def new_local(e_ptr: np.ndarray, e_tgt: np.ndarray, targets: int, dtype: Any) ->
 if numba is not None:
     _jit = numba.njit(cache=True, nogil=True)
     _list_lengths = _jit(list_lengths)
-    # Sums may be reordered (vectorized gathers); nothing else is relaxed.
+    # Sums may be reordered (vectorized gathers); nothing else is relaxed (_evaluate).
     _jit_sums = numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
-
-    @_jit_sums
-    def _gain(j: int, e_ptr: Any, e_tgt: Any, weighted_miss: Any) -> float:
-        acc = 0.0
-        for q in range(e_ptr[j], e_ptr[j + 1]):
-            acc += weighted_miss[e_tgt[q]]
-        return acc
 
     @_jit
     def _localize(j: int, e_ptr: Any, e_tgt: Any, weights: Any, local: Local,
@@ -145,19 +138,62 @@ if numba is not None:
             z += noise[t, j]
         return z / tau
 
+    @_jit_sums
+    def _evaluate(candidates: Any, count: int, high: float, cut: float, e_ptr: Any,
+                  e_tgt: Any, weights: Any, local: Local, weighted_miss: Any, gains: Any,
+                  logits: Any, exact: Any, penalty: Any, rest: Any, rho: Any, noise: Any,
+                  has_noise: bool, t: int, tau: float, prefetch: bool,
+                  assigned: int) -> tuple[float, int]:
+        """The gains and logits of the listed stale rows (``candidates[:count]``), in list
+        order, each bound tested against the maximum exact logit so far (``high``, raised as
+        they are evaluated; one under it by more than ``-cut`` has ``p = 0``). Returns the
+        maximum and the local ids assigned.
+
+        One call per step, the sum written out here: a call per row (three arrays passed)
+        cost more than a short row's sum (26 against 10 ns per row of 10 entries). Sums may
+        be reordered (this function's flags: vectorized gathers); the logit
+        (:func:`_logit`) and every comparison are exact."""
+        for c in range(count):
+            j = candidates[c]
+            # The next row's index lines while this one is summed, if its bound passes
+            # now (high only rises: one that fails now is skipped).
+            if prefetch and c + 1 < count and logits[candidates[c + 1]] - high >= cut:
+                ahead = candidates[c + 1]
+                prefetch_row(e_ptr, local.e_tgt if local.mapped[ahead] else e_tgt, ahead)
+            if logits[j] - high < cut:
+                continue
+            if not local.mapped[j]:
+                assigned = _localize(j, e_ptr, e_tgt, weights, local, weighted_miss, assigned)
+            acc = 0.0
+            for q in range(e_ptr[j], e_ptr[j + 1]):
+                acc += weighted_miss[local.e_tgt[q]]
+            gains[j] = acc
+            logits[j] = _logit(acc, penalty[j], rest[j], rho[j], noise, has_noise, t, j, tau)
+            exact[j] = True
+            high = max(high, logits[j])
+        return high, assigned
+
     @_jit
     def _forward_kernel(e_ptr: Any, e_tgt: Any, weights: Any, singleton: Any, penalty: Any,
                         noise: Any, has_noise: bool, tau: float, hard: bool, tiny: float,
                         s: Any, rest: Any, stop_p: Any, first: Any, choice: Any,
                         moved_end: Any, nonzero_end: Any, grouped: bool, groups: Any,
                         capacity: Any, rooms: Any, dvals: Any, weighted_miss: Any,
-                        lists: Any, ends: Any, local: Local, prefetch: bool) -> Any:
+                        lists: Any, ends: Any, local: Local, prefetch: bool, t_ptr: Any,
+                        t_el: Any, reach: Any) -> Any:
         """One row's ``k`` steps from ``s = 0`` (``rest = 1 - s`` kept beside it); its
         tape appended to the batch's ``lists`` (``moved``, ``moved_rest``, ``nonzero``,
         ``nonzero_p``, ``log_value``, each doubled when full) after their ``ends``, its
         rows given local target ids as it first reads them (``local``; ``ends[3]`` ids so
         far); ``a P`` by local id in ``weighted_miss``. Returns the lists (new ones if they
-        grew) and their ends."""
+        grew) and their ends.
+
+        A gain stays exact until one of its targets' ``a P`` changes: ``exact[j]`` says
+        ``gains[j]`` was evaluated since, and such a gain is reused, not summed again (the
+        same entries in the same order give bitwise the same value). After a step the rows
+        over the moved factors' targets (``t_el``; ``reach`` entries per moved row) lose
+        the mark, where that costs less than the reuse it keeps; otherwise every mark is
+        dropped."""
         moved, moved_rest, nonzero, nonzero_p, log_value = lists
         count_moved, count_nonzero, pos, assigned = ends
         n = s.shape[0]
@@ -176,6 +212,7 @@ if numba is not None:
         # gathers' random reads cost by footprint (float32 halves it).
         weighted_miss[:assigned] = local.weights[:assigned]
         gains = singleton.copy()  # upper bounds; exact where re-evaluated
+        exact = np.zeros(n, np.bool_)  # gains[j] evaluated since its targets last changed
         logits = np.empty(n, np.float64)  # bounded logits (exact where re-evaluated)
         candidates = np.empty(n, np.int64)
         expo = np.empty(n, np.float64)
@@ -219,43 +256,37 @@ if numba is not None:
             # than -cut has p = 0, and the remaining ones are re-evaluated.
             high = stop
             if top >= 0:
-                # Evaluated as in the loop below, written out twice: as one helper (numba
-                # inline="always") the forward ran 1.34-1.47x slower on B3 and the flat
-                # instances.
-                if not local.mapped[top]:
-                    assigned = _localize(top, e_ptr, e_tgt, weights, local, weighted_miss,
-                                         assigned)
-                gains[top] = _gain(top, e_ptr, local.e_tgt, weighted_miss)
-                logits[top] = _logit(gains[top], penalty[top], rest[top], rho[top], noise,
-                                     has_noise, t, top, tau)
+                if not exact[top]:  # evaluated whatever its bound (high = -inf)
+                    candidates[0] = top
+                    _, assigned = _evaluate(
+                        candidates, 1, -np.inf, cut, e_ptr, e_tgt, weights, local,
+                        weighted_miss, gains, logits, exact, penalty, rest, rho, noise,
+                        has_noise, t, tau, False, assigned)
                 high = max(high, logits[top])
+            # Exact gains cost nothing: their logits raise the bound before any stale one
+            # is tested (fewer pass), and only stale ones are listed for evaluation.
+            for j in range(n):
+                if exact[j]:
+                    high = max(high, logits[j])
             count = 0
             for j in range(n):  # branch-free: most coordinates fail the test
                 candidates[count] = j
-                count += logits[j] - high >= cut
+                count += (logits[j] - high >= cut) > exact[j]
             # Re-evaluate them, the bound checked again against the raised maximum: the
-            # skipped ones (p = 0 too) leave the list.
-            kept = 0
+            # skipped ones have p = 0 too.
+            high, assigned = _evaluate(
+                candidates, count, high, cut, e_ptr, e_tgt, weights, local, weighted_miss,
+                gains, logits, exact, penalty, rest, rho, noise, has_noise, t, tau, prefetch,
+                assigned)
+            # Every logit within -cut of the maximum is exact now (a stale bound that
+            # high - cut, which only rose, did not reject was evaluated): list them.
+            count = 0
+            for j in range(n):
+                candidates[count] = j
+                count += logits[j] - high >= cut
+            listed = 0  # their entries: what the next step may reuse
             for c in range(count):
-                j = candidates[c]
-                # The next row's index lines while this one is summed, if its bound passes
-                # now (high only rises: one that fails now is skipped).
-                if prefetch and c + 1 < count and logits[candidates[c + 1]] - high >= cut:
-                    ahead = candidates[c + 1]
-                    prefetch_row(e_ptr, local.e_tgt if local.mapped[ahead] else e_tgt, ahead)
-                if logits[j] - high < cut:
-                    continue
-                if j != top:
-                    if not local.mapped[j]:
-                        assigned = _localize(j, e_ptr, e_tgt, weights, local, weighted_miss,
-                                             assigned)
-                    gains[j] = _gain(j, e_ptr, local.e_tgt, weighted_miss)
-                    logits[j] = _logit(gains[j], penalty[j], rest[j], rho[j], noise,
-                                       has_noise, t, j, tau)
-                    high = max(high, logits[j])
-                candidates[kept] = j
-                kept += 1
-            count = kept
+                listed += np.int64(e_ptr[candidates[c] + 1] - e_ptr[candidates[c]])
             # The softmax over the candidates and the stop logit; the rest are 0.
             total = math.exp(stop - high)
             for c in range(count):
@@ -333,6 +364,22 @@ if numba is not None:
                     entry[e] = value
                     weighted_miss[u] = value * ratio
                 pos += width
+            # The gains over the moved targets are stale now. Marking them costs the
+            # moved rows' reach (stale entries of t_el); it saves the listed rows that no
+            # mark reaches, about listed (1 - stale / n) entries. Where that is less (wide,
+            # dense steps: most gains go stale anyway), every mark is dropped (O(n)).
+            stale = 0
+            for c in range(step_start, count_moved):
+                stale += reach[moved[c]]
+            if stale * n <= listed * (n - stale):
+                for c in range(step_start, count_moved):
+                    j = moved[c]
+                    for q in range(e_ptr[j], e_ptr[j + 1]):
+                        u = e_tgt[q]
+                        for r in range(t_ptr[u], t_ptr[u + np.uint64(1)]):
+                            exact[t_el[r]] = False
+            elif count_moved > step_start:
+                exact[:] = False
             moved_end[t] = count_moved - row_start
         return ((moved, moved_rest, nonzero, nonzero_p, log_value),
                 (count_moved, count_nonzero, pos, assigned))
@@ -343,8 +390,9 @@ if numba is not None:
                              hard: bool, tiny: float, s: Any, rest: Any, stop_p: Any,
                              first: Any, choice: Any, moved_end: Any, nonzero_end: Any,
                              weighted_miss: Any, grouped: bool, groups: Any, capacity: Any,
-                             rooms: Any, dvals: Any, prefetch: bool, lists: Any,
-                             local: Local, assigned: int) -> Any:
+                             rooms: Any, dvals: Any, prefetch: bool, t_ptr: Any,
+                             t_el: Any, reach: Any, lists: Any, local: Local,
+                             assigned: int) -> Any:
         """:func:`_forward_kernel` on every row of a batch, in one call (a call from
         Python costs more than a small row's work); the rows' tapes written one after the
         other into one set of ``lists`` (``moved``, ``moved_rest``, ``nonzero``,
@@ -365,7 +413,7 @@ if numba is not None:
                 has_noise, tau,
                 hard, tiny, s[r], rest[r], stop_p[r], first[r], choice[r], moved_end[r],
                 nonzero_end[r], grouped, groups, capacity, rooms[r], dvals[r],
-                weighted_miss[r], lists, ends, local, prefetch)
+                weighted_miss[r], lists, ends, local, prefetch, t_ptr, t_el, reach)
             row_targets[r] = ends[3]
             starts[0, r + 1] = ends[0]
             starts[1, r + 1] = ends[1]
@@ -378,7 +426,8 @@ if numba is not None:
                             hard: bool, tiny: float, s: Any, rest: Any, stop_p: Any,
                             first: Any, choice: Any, moved_end: Any, nonzero_end: Any,
                             weighted_miss: Any, grouped: bool, groups: Any, capacity: Any,
-                            rooms: Any, dvals: Any, prefetch: bool) -> Any:
+                            rooms: Any, dvals: Any, prefetch: bool, t_ptr: Any,
+                            t_el: Any, reach: Any) -> Any:
         """:func:`_forward_rows_kernel` with its lists and a fresh numbering made here: a
         small call's twelve arrays unboxed from Python cost more (about 20 us) than
         allocating them. Returns the lists cut to their lengths, the starts, the rows in
@@ -390,7 +439,7 @@ if numba is not None:
         lists, ends, starts, row_targets = _forward_rows_kernel(
             e_ptr, e_tgt, weights, singleton, costs, lam2, noise, has_noise, tau, hard, tiny,
             s, rest, stop_p, first, choice, moved_end, nonzero_end, weighted_miss, grouped,
-            groups, capacity, rooms, dvals, prefetch, lists, local, 0)
+            groups, capacity, rooms, dvals, prefetch, t_ptr, t_el, reach, lists, local, 0)
         moved, moved_rest, nonzero, nonzero_p, log_value = lists
         return (moved[:ends[0]], moved_rest[:ends[0]], nonzero[:ends[1]], nonzero_p[:ends[1]],
                 log_value[:ends[2]], starts, local.e_tgt, local.target_of, local.row_end,

@@ -255,7 +255,7 @@ def fused_forward(layout: CoverageLayout, w: torch.Tensor, lam: float, k: int, t
             noise_np, noise is not None, float(tau), bool(hard), tiny, s, rest, stop_p, first,
             choice, moved_end, nonzero_end)
     tail = (grouped, given.groups, given.capacity.astype(np_dtype), rooms, dvals,
-            bool(prefetch))
+            bool(prefetch), layout.t_ptr, layout.t_el, layout.reach)
     if max(log, rows * targets) * np.dtype(np_dtype).itemsize < workspace.LENT_MIN_BYTES:
         # A small call: its lists and a fresh numbering made in the kernel (unboxing them
         # from Python would cost more than the call's work), no pool, no kept numbering.

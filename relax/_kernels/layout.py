@@ -15,7 +15,8 @@ class CoverageLayout:
 
     ``e_tgt[e_ptr[j]:e_ptr[j + 1]]`` are the targets of element ``j``,
     ``t_el[t_ptr[u]:t_ptr[u + 1]]`` the elements of target ``u``, ``weights`` the ``a_u``,
-    ``singleton`` the gains at ``s = 0``.
+    ``singleton`` the gains at ``s = 0``, ``reach[j]`` the entries of ``t_el`` over
+    ``j``'s targets (``sum_{u in T_j} |E_u|``: what a change of ``j``'s factor makes stale).
 
     Every index array is unsigned: the row pointers uint64, the per-entry indices the
     narrower of uint32 and uint64 that holds them (:func:`index_array`). numba wraps
@@ -31,6 +32,7 @@ class CoverageLayout:
     t_el: np.ndarray  # (nnz,) uint32 (uint64 past 2^32 elements)
     weights: np.ndarray  # (m',) float64
     singleton: np.ndarray  # (n,) float64
+    reach: np.ndarray  # (n,) int64
 
 
 def index_array(values: np.ndarray, bound: int) -> np.ndarray:

@@ -399,3 +399,69 @@ def test_small_and_lent_calls_give_bitwise_the_same_values(monkeypatch):
         (g,) = torch.autograd.grad((x * probe).sum(), w)
         out.append((x, g))
     assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1])
+
+
+def test_layout_reach_counts_the_entries_over_each_elements_targets():
+    # reach[j] = sum over j's targets u of |E_u|: (A A^T 1)_j, from the dense incidence.
+    rng = np.random.default_rng(70)
+    cover = rng.random((40, 90)) < 0.05
+    cover[:, 7] = False  # a target nobody covers
+    cover[3] = False  # an element without targets
+    layout = relax.WeightedCoverage(cover, rng.uniform(0.5, 1.5, 90)).coverage_layout()
+    a = cover.astype(np.int64)
+    np.testing.assert_array_equal(layout.reach, a @ (a.T @ np.ones(40, np.int64)))
+    assert layout.reach.dtype == np.int64
+
+
+def _sparse_instance(rng):
+    # Few targets per element, about one element per target: a step's moves reach few
+    # rows, so the kernels keep the other gains from earlier steps instead of summing them.
+    return _instance(rng, 400, 4000, 0.0025, 12, batch=(1,))
+
+
+@pytest.mark.parametrize("hard", [False, True])
+def test_reused_gains_are_the_gains_at_each_step(hard):
+    # Each step's softmax from the tape against a plain evaluation of every gain at that
+    # step's point: a reused gain that a move made stale would change a probability. The
+    # check also finds rows of a step's support that the previous step's moves did not
+    # reach, which the kernel took from the earlier sum (the mechanism engages).
+    rng = np.random.default_rng(71)
+    problem, W = _sparse_instance(rng)
+    f, w, tau = problem.f, W[0], 0.05
+    layout = f.coverage_layout()
+    _, tape = dcsg_fused.fused_forward(layout, w[None], problem.lam, problem.budget, tau,
+                                       hard, None)
+    incidence = np.zeros((f.n, layout.weights.shape[0]), bool)
+    for j in range(f.n):
+        incidence[j, layout.e_tgt[layout.e_ptr[j]:layout.e_ptr[j + 1]]] = True
+    shares = incidence.astype(np.int64) @ incidence.T.astype(np.int64) > 0
+    tiny = torch.finfo(F64).tiny
+    probs, rests = tape.probs(0), tape.rests(0)
+    reused = 0
+    for t in range(problem.budget):
+        rest = torch.from_numpy(rests[t])
+        logits = torch.cat([f.gains(1 - rest) - 2 * problem.lam * w * rest,
+                            torch.zeros(1, dtype=F64)]) / tau
+        expo = torch.exp(logits - logits.max())
+        p = torch.where(expo < tiny, 0.0, expo)
+        p = p / p.sum()
+        p = torch.where(p < tiny, 0.0, p)
+        got = torch.from_numpy(probs[t])
+        assert torch.equal(got > 0, p > 0), t
+        torch.testing.assert_close(got, p, rtol=1e-12, atol=0)
+        if t:  # supported now and in the last step, and no move since reached its targets
+            moved = np.flatnonzero(rests[t] != rests[t - 1])
+            untouched = ~shares[moved].any(axis=0) if moved.size else np.ones(f.n, bool)
+            reused += int(np.sum(untouched & (probs[t][:-1] > 0) & (probs[t - 1][:-1] > 0)))
+    assert reused > problem.budget  # many supported rows kept their earlier gains
+
+
+@pytest.mark.parametrize(("hard", "noise"), [(False, False), (True, False), (False, True),
+                                             (True, True)])
+def test_reused_gains_equal_the_recorded_unroll(hard, noise):
+    # tau = 0.1: at 0.05 this instance's late steps amplify rounding (near ties): the
+    # torch path and the unroll already differ by 4e-12 there, the kernels (with or
+    # without reuse) by 1e-10.
+    rng = np.random.default_rng(72)
+    problem, W = _sparse_instance(rng)
+    _check_fused_against_unroll(problem, W, 0.1, hard, noise, rng, compiled=True)
