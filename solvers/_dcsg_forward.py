@@ -248,10 +248,14 @@ if numba is not None:
                     logits[j] = rho[j] * (gains[j] - penalty[j] * rest[j]) / tau
             best = -np.inf
             top = -1
+            # Exact gains cost nothing: the largest exact logit raises the bound before any
+            # stale one is tested (fewer pass), in the argmax's pass.
+            known = -np.inf
             for j in range(n):
                 if logits[j] > best:
                     best = logits[j]
                     top = j
+                known = max(known, logits[j] if exact[j] else -np.inf)
             # An exact logit bounds the maximum from below; every bound under it by more
             # than -cut has p = 0, and the remaining ones are re-evaluated.
             high = stop
@@ -263,12 +267,8 @@ if numba is not None:
                         weighted_miss, gains, logits, exact, penalty, rest, rho, noise,
                         has_noise, t, tau, False, assigned)
                 high = max(high, logits[top])
-            # Exact gains cost nothing: their logits raise the bound before any stale one
-            # is tested (fewer pass), and only stale ones are listed for evaluation.
-            for j in range(n):
-                if exact[j]:
-                    high = max(high, logits[j])
-            count = 0
+            high = max(high, known)
+            count = 0  # the stale ones listed for evaluation
             for j in range(n):  # branch-free: most coordinates fail the test
                 candidates[count] = j
                 count += (logits[j] - high >= cut) > exact[j]
