@@ -2,7 +2,7 @@
 backward, in one compiled loop (numba) that touches only what a step changes.
 
 The torch path (:mod:`solvers.dcsg`) pays four sparse products over every incidence per
-step. Three facts about D-CSG on coverage let a step skip most of them, with the same
+step. Four facts about D-CSG on coverage let a step skip most of them, with the same
 result to rounding:
 
 * **The factors move rarely.** ``P_u = prod_{i covers u} (1 - s_i)`` changes only at
@@ -15,6 +15,10 @@ result to rounding:
   under the dtype's smallest normal, which D-CSG flushes to 0 (:mod:`relax.denormals`).
   Only the others are re-evaluated (``gains_j = sum_{u in T_j} a_u P_u``): lazy greedy's
   bound applied to the relaxed step (Minoux 1978).
+* **A gain stays exact until a move reaches its targets.** After a step the coordinates
+  over the moved factors' targets lose their mark (``t_el``; ``CoverageLayout.reach``
+  entries per moved coordinate), and a marked gain is reused, not summed again. Where the
+  marks would cost more than the reuse they keep, every mark is dropped.
 * **The backward needs few coordinates.** A step's cotangent lives on its softmax
   support, and the gradient with respect to ``s`` before step ``t`` is read later only on
   the supports of the steps before ``t``: its vector-Jacobian product is evaluated there.
