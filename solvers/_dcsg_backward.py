@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from solvers._prefetch import prefetch as prefetch_line
 from solvers._prefetch import prefetch_row
 
 try:
@@ -22,6 +23,11 @@ __all__: list[str] = []
 # Clearing dP by one sequential sweep over its m targets costs about as much as this many
 # of the scatter's random writes (B3, 10^6 entries: 0.27 against 1.56 ns per entry).
 _SWEEP_PER_ENTRY = 6
+# The undo log is read backwards, a row's entries at a time, in an order the hardware
+# prefetcher does not follow: each row asks for the lines this many entries below it,
+# about ten rows of the flat-gain instance ahead (the log, 30 MB there, is in memory by
+# the time the backward reads it).
+_LOG_AHEAD = 1024
 
 if numba is not None:
     from solvers._dcsg_forward import _jit, _jit_sums, _penalty
@@ -86,6 +92,10 @@ if numba is not None:
                 rest[j] = moved_rest[c]
                 width = np.int64(e_ptr[j + 1] - e_ptr[j])
                 pos -= width
+                if prefetch:  # the log's lines _LOG_AHEAD entries below, read soon
+                    for q in range(max(pos - _LOG_AHEAD, 0), max(pos - _LOG_AHEAD + width, 0),
+                                   64 // log_value.itemsize):
+                        prefetch_line(log_value, q)
                 entry = log_value[pos:pos + width]
                 begin = e_ptr[j]
                 for e in range(width):
