@@ -349,6 +349,10 @@ if numba is not None:
                 moved_rest[count_moved] = old
                 ratios[count_moved - step_start] = new / old  # old > 0: 0 cannot move
                 count_moved += 1
+            logged = 0  # the step's log entries: room for them made once
+            for c in range(step_start, count_moved):
+                logged += np.int64(e_ptr[moved[c] + 1] - e_ptr[moved[c]])
+            log_value = _grown(log_value, pos, pos + logged)
             for c in range(step_start, count_moved):
                 j = moved[c]
                 if prefetch and c + 1 < count_moved:  # every moved row was evaluated: local
@@ -356,7 +360,6 @@ if numba is not None:
                 ratio = ratios[c - step_start]
                 begin = e_ptr[j]
                 width = np.int64(e_ptr[j + 1] - begin)
-                log_value = _grown(log_value, pos, pos + width)
                 entry = log_value[pos:pos + width]
                 for e in range(width):
                     u = local.e_tgt[begin + np.uint64(e)]
