@@ -129,13 +129,14 @@ if numba is not None:
         return out
 
     @_jit
-    def _logit(gain: float, penalty: float, rest: float, rho: float, noise: Any,
-               has_noise: bool, t: int, j: int, tau: float) -> float:
+    def _logit(gain: float, penalty: float, rest: float, rho: float, noise: float,
+               has_noise: bool, tau: float) -> float:
         """``(rho_j (gain - 2 lam w_j (1 - s_j)) + G_tj) / tau`` (``rho_j = 1`` without
-        groups: the product is exact, so the logit is bitwise the ungrouped one)."""
+        groups: the product is exact, so the logit is bitwise the ungrouped one). Scalars
+        only: it is called per evaluated row, and passing an array costs more."""
         z = rho * (gain - penalty * rest)
         if has_noise:
-            z += noise[t, j]
+            z += noise
         return z / tau
 
     @_jit_sums
@@ -168,7 +169,8 @@ if numba is not None:
             for q in range(e_ptr[j], e_ptr[j + 1]):
                 acc += weighted_miss[local.e_tgt[q]]
             gains[j] = acc
-            logits[j] = _logit(acc, penalty[j], rest[j], rho[j], noise, has_noise, t, j, tau)
+            logits[j] = _logit(acc, penalty[j], rest[j], rho[j],
+                               noise[t, j] if has_noise else 0.0, has_noise, tau)
             exact[j] = True
             high = max(high, logits[j])
         return high, assigned
