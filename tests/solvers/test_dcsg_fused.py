@@ -401,18 +401,6 @@ def test_small_and_lent_calls_give_bitwise_the_same_values(monkeypatch):
     assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1])
 
 
-def test_layout_reach_counts_the_entries_over_each_elements_targets():
-    # reach[j] = sum over j's targets u of |E_u|: (A A^T 1)_j, from the dense incidence.
-    rng = np.random.default_rng(70)
-    cover = rng.random((40, 90)) < 0.05
-    cover[:, 7] = False  # a target nobody covers
-    cover[3] = False  # an element without targets
-    layout = relax.WeightedCoverage(cover, rng.uniform(0.5, 1.5, 90)).coverage_layout()
-    a = cover.astype(np.int64)
-    np.testing.assert_array_equal(layout.reach, a @ (a.T @ np.ones(40, np.int64)))
-    assert layout.reach.dtype == np.int64
-
-
 def _sparse_instance(rng):
     # Few targets per element, about one element per target: a step's moves reach few
     # rows, so the kernels keep the other gains from earlier steps instead of summing them.

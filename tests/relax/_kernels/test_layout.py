@@ -1,5 +1,6 @@
 """The compiled kernels' CSR layout of weighted coverage (relax._kernels.layout): unsigned
-index arrays, as narrow as they fit, holding the incidence exactly."""
+index arrays, as narrow as they fit, holding the incidence exactly, and each element's
+reach (the entries a move of its factor makes stale)."""
 
 from __future__ import annotations
 
@@ -42,3 +43,16 @@ def test_coverage_layout_holds_the_incidence_in_unsigned_arrays(seed):
         np.testing.assert_array_equal(np.sort(layout.t_el[begin:end]),
                                       np.flatnonzero(dense[:, target]))
     np.testing.assert_allclose(layout.singleton, dense @ weights)
+
+
+def test_layout_reach_counts_the_entries_over_each_elements_targets():
+    # reach[j] = sum over j's targets u of |E_u|: (A A^T 1)_j, from the dense incidence.
+    rng = np.random.default_rng(70)
+    cover = rng.random((40, 90)) < 0.05
+    cover[:, 7] = False  # a target nobody covers
+    cover[3] = False  # an element without targets
+    layout = WeightedCoverage(cover, rng.uniform(0.5, 1.5, 90)).coverage_layout()
+    a = cover.astype(np.int64)
+    np.testing.assert_array_equal(layout.reach, a @ (a.T @ np.ones(40, np.int64)))
+    assert layout.reach.dtype == np.int64
+
