@@ -14,6 +14,13 @@ run on an idle machine in the same rounds; the kept load reading is dropped
 counts the policy planned in either condition (the most frequent over the rounds), each
 case's time, the planned time beside the busy process over its idle time, and the faster
 fixed count's time over the planned one's in either condition.
+
+The timed call is the first after the neighbour's change (and the settle). Each visit
+then makes one more call in the same state, reported beside it as the "next call": on
+this 2-core VM the first call carries transients that depend on which cases ran just
+before (beside a neighbour that has just started, one thread per core took 80-140 ms
+where the next call took 10-15 ms), and the next call shows what a loop of calls meets
+once they have passed.
 """
 
 from __future__ import annotations
@@ -21,8 +28,10 @@ from __future__ import annotations
 import collections
 import contextlib
 import dataclasses
+import math
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -48,6 +57,7 @@ from comparisons.tooling.bench.harness import (
     Sizes,
     clock,
     random_incidence,
+    ratio,
     timed_forward_backward,
 )
 
@@ -125,6 +135,9 @@ class Point:
     # per condition, the count the policy planned in each round of the "planned" case
     planned: dict[str, list[int]] = dataclasses.field(
         default_factory=lambda: {d: [] for d in CONDITIONS})
+    # per case, forward + backward of the call after the timed one, in the same state
+    next_call: dict[str, list[float]] = dataclasses.field(
+        default_factory=lambda: {case_name(c, d): [] for c in COUNTS for d in CONDITIONS})
 
 
 def _instances(sizes: Sizes) -> list[Instance]:
@@ -175,7 +188,10 @@ def _case(count: str, condition: str) -> Case:
                 if count == "planned":  # the reading the solver call will reuse
                     point.planned[condition].append(
                         threads_for(entries, f.tuning, threads) or threads)
-                return run()
+                first = run()
+                again = run()  # the neighbour's change is no longer news
+                point.next_call[case_name(count, condition)].append(sum(again.values()))
+                return first
             finally:
                 if condition == "busy":
                     _Busy.signal(signal.SIGSTOP)
@@ -208,6 +224,15 @@ def _rows(measured: list[Measured]) -> list[dict[str, Any]]:
             row[f"fastest_fixed_{d}"] = fastest
             row[f"fastest_over_planned_{d}"] = m.ratio(case_name(fastest, d),
                                                        case_name("planned", d))
+        nexts = {case: statistics.median(times) if times else None
+                 for case, times in point.next_call.items()}
+        for c in COUNTS:
+            for d in CONDITIONS:
+                row[f"{c} {d} next call (s)"] = nexts[case_name(c, d)]
+        for d in CONDITIONS:
+            fastest = min(FIXED, key=lambda c, d=d: nexts[case_name(c, d)] or math.inf)
+            row[f"fastest_over_planned_{d}_next_call"] = ratio(nexts[case_name(fastest, d)],
+                                                               nexts[case_name("planned", d)])
         out.append(row)
     return out
 
@@ -253,5 +278,8 @@ B7 = Benchmark(
     notes=("The busy process spins one core in pure Python. 'planned' is the policy at "
            "the caller's count of one thread per core, its load reading included; the "
            "planned threads columns are the counts it chose. A planned busy / idle near 1 "
-           "means the call kept to the free core.",),
+           "means the call kept to the free core.",
+           "Next call: each visit makes a second call in the same state, after the timed "
+           "one (the first after the neighbour started or stopped); its medians and "
+           "ratios are the second table. The targets read the first call.",),
 )

@@ -64,15 +64,28 @@ def _tables(name: str, result: dict[str, Any]) -> list[tuple[list[str], list[lis
                   for r in rows])]
     if name == "B7":
         counts = ("1 thread", "all threads", "planned")
-        return [(["n", "nnz", "rows", "entries", "planned threads, idle / busy",
-                  *[f"{c} {d} (ms)" for c in counts for d in ("idle", "busy")],
-                  "planned busy / idle", "fastest / planned, idle",
-                  "fastest / planned, busy"],
-                 [[r["n"], r["nnz"], r["rows"], r["entries"],
-                   f"{r['planned threads idle']} / {r['planned threads busy']}",
-                   *[_scaled(r[f"{c} {d} (s)"], 1e3) for c in counts for d in ("idle", "busy")],
-                   r["planned_busy_over_idle"], r["fastest_over_planned_idle"],
-                   r["fastest_over_planned_busy"]] for r in rows])]
+        tables = [(["n", "nnz", "rows", "entries", "planned threads, idle / busy",
+                    *[f"{c} {d} (ms)" for c in counts for d in ("idle", "busy")],
+                    "planned busy / idle", "fastest / planned, idle",
+                    "fastest / planned, busy"],
+                   [[r["n"], r["nnz"], r["rows"], r["entries"],
+                     f"{r['planned threads idle']} / {r['planned threads busy']}",
+                     *[_scaled(r[f"{c} {d} (s)"], 1e3) for c in counts
+                       for d in ("idle", "busy")],
+                     r["planned_busy_over_idle"], r["fastest_over_planned_idle"],
+                     r["fastest_over_planned_busy"]] for r in rows])]
+        if rows and "fastest_over_planned_busy_next_call" in rows[0]:  # older runs lack it
+            tables.append((["n", "nnz", "rows",
+                            *[f"{c} {d}, next call (ms)" for c in counts
+                              for d in ("idle", "busy")],
+                            "fastest / planned, idle, next call",
+                            "fastest / planned, busy, next call"],
+                           [[r["n"], r["nnz"], r["rows"],
+                             *[_scaled(r[f"{c} {d} next call (s)"], 1e3) for c in counts
+                               for d in ("idle", "busy")],
+                             r["fastest_over_planned_idle_next_call"],
+                             r["fastest_over_planned_busy_next_call"]] for r in rows]))
+        return tables
     if name == "B5":
         tables = [(["cut-off", "field", "n", "nnz", "rows", "planned", "kernel A (ms)",
                     "kernel B (ms)", "other / planned"],

@@ -40,7 +40,8 @@ ROW_KEYS = {
            "constrained_over_unconstrained", "supports_groups"},
     "B7": {"n", "nnz", "rows", "entries", "planned threads idle", "planned threads busy",
            "planned_busy_over_idle", "fastest_over_planned_idle",
-           "fastest_over_planned_busy"},
+           "fastest_over_planned_busy", "fastest_over_planned_idle_next_call",
+           "fastest_over_planned_busy_next_call"},
 }
 ALL = ["B1", "B2", "B3", "B4", "B5", "B6", "B7"]
 
@@ -208,6 +209,13 @@ def check_b7(b7: dict) -> None:
             assert times[(r[f"fastest_fixed_{d}"], d)] == fastest
             assert r[f"fastest_over_planned_{d}"] == pytest.approx(
                 fastest / times[("planned", d)])
+        # the call after each timed one, in the same state: its own medians and ratios
+        nexts = {(c, d): r[f"{c} {d} next call (s)"] for c, d in times}
+        assert all(t > 0 for t in nexts.values())
+        for d in ("idle", "busy"):
+            fastest = min(nexts[(c, d)] for c in ("1 thread", "all threads"))
+            assert r[f"fastest_over_planned_{d}_next_call"] == pytest.approx(
+                fastest / nexts[("planned", d)])
     assert b7["settings"]["all threads"] == os.cpu_count()
     assert len(b7["targets"]) == 3
 
@@ -248,6 +256,8 @@ def check_files(out: Path, names: list[str]) -> dict:
         assert "| costs (flat gain) |" in text and "| time (SpMV) |" in text
     if "B4" in names and data["benchmarks"]["B4"].get("submodlib_rows"):
         assert "| submodlib LazyGreedy (ms/inst.) |" in text
+    if "B7" in names and "skipped" not in data["benchmarks"]["B7"]:
+        assert "| fastest / planned, busy, next call |" in text
     assert "## Provenance" in text and "Git commit" in text
     assert "| --- |" in text
     return data
