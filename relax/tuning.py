@@ -56,7 +56,7 @@ class Tuning:
     sparse_min_block_rows: int = _cutoff(
         32, "B2 dcsg (coverage)", "weighted coverage never blocks below this many rows")
     local_zero_entries: int = _cutoff(
-        1 << 18, "B5 zero-counts",
+        1 << 16, "B5 zero-counts",
         "weighted coverage gains_vjp counts exact zero factors from the entries of the "
         "elements at 1 above rows x nnz > this, by two more sparse products below")
     row_product_entries: int = _cutoff(
