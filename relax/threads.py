@@ -4,15 +4,20 @@ torch splits a CPU op over its intra-op threads (OpenMP) once the op is large en
 every split ends at a barrier. When another process keeps a core busy, a thread that
 loses its core stalls each barrier for a time slice (bench B7: beside one busy process,
 one thread per core runs D-CSG's torch path several times slower than on an idle
-machine), while on an idle machine the split pays at every size B7 measures. Changing
-the count costs too: it wakes libgomp's idle workers, which spin for milliseconds (B7's
-busy column; ``OMP_WAIT_POLICY=PASSIVE`` avoids it). So a call whose step touches at least
-``max(TORCH_GRAIN_SIZE, tuning.threads_min_entries)`` entries (rows x ``f.entries``)
-runs with the caller's count, or with the cores other processes leave free right now
-when those are fewer (:func:`relax.cpu_load.free_cores`: the kernel's runnable count
-less this process's own running threads). Smaller calls split nothing and are left alone.
-Where the load cannot be read (no ``/proc``) a call runs with one thread below
-``tuning.threads_unprobed_entries`` and with the caller's count from it on.
+machine), while on an idle machine the split pays at every size B7 measures. So a call
+whose step touches at least ``max(TORCH_GRAIN_SIZE, tuning.threads_min_entries)`` entries
+(rows x ``f.entries``) runs with the caller's count, or with the cores other processes
+leave free right now when those are fewer (:func:`relax.cpu_load.free_cores`: the
+kernel's runnable count less this process's own running threads). Smaller calls split
+nothing and are left alone. Where the load cannot be read (no ``/proc``) a call runs with
+one thread below ``tuning.threads_unprobed_entries`` and with the caller's count from it
+on.
+
+What the plan cannot remove: after the caller's own parallel work, libgomp's workers
+spin for milliseconds before they sleep, and a call cut to the free core shares it with
+them meanwhile (B7's first-call table; ``OMP_WAIT_POLICY=PASSIVE`` avoids the spin). The
+next call, after the solver's own one-thread call, runs as one thread does (B7's
+next-call table).
 
 The thread count is process-wide state (``torch.set_num_threads``): it is restored after
 the call, and two calls from different Python threads may see each other's setting for
