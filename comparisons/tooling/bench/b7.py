@@ -16,11 +16,11 @@ case's time, the planned time beside the busy process over its idle time, and th
 fixed count's time over the planned one's in either condition.
 
 The timed call is the first after the neighbour's change (and the settle). Each visit
-then makes one more call in the same state, reported beside it as the "next call": on
-this 2-core VM the first call carries transients that depend on which cases ran just
-before (beside a neighbour that has just started, one thread per core took 80-140 ms
-where the next call took 10-15 ms), and the next call shows what a loop of calls meets
-once they have passed.
+then makes one more call in the same state, reported beside it as the "next call". The
+first call carries transients that depend on the cases run just before it (libgomp's
+workers still spinning after a two-thread case, a neighbour that has just started); the
+next call, after the solver's own call, shows what a loop of calls meets once they have
+passed.
 """
 
 from __future__ import annotations
