@@ -35,7 +35,7 @@ import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -208,10 +208,21 @@ def _most_frequent(counts: list[int]) -> int | None:
     return collections.Counter(counts).most_common(1)[0][0] if counts else None
 
 
+def _fastest_over_planned(time_of: Callable[[str], float | None], condition: str
+                          ) -> tuple[str, float | None]:
+    """The faster fixed count in ``condition`` and its time over the planned count's,
+    from ``time_of(case name)``."""
+    fastest = min(FIXED, key=lambda c: time_of(case_name(c, condition)) or math.inf)
+    return fastest, ratio(time_of(case_name(fastest, condition)),
+                          time_of(case_name("planned", condition)))
+
+
 def _rows(measured: list[Measured]) -> list[dict[str, Any]]:
     out = []
     for m in measured:
         point = m.instance.value
+        nexts = {case: statistics.median(times) if times else None
+                 for case, times in point.next_call.items()}
         row = {**m.instance.fields,
                **{f"planned threads {d}": _most_frequent(point.planned[d])
                   for d in CONDITIONS},
@@ -220,19 +231,12 @@ def _rows(measured: list[Measured]) -> list[dict[str, Any]]:
                "planned_busy_over_idle": m.ratio(case_name("planned", "busy"),
                                                  case_name("planned", "idle"))}
         for d in CONDITIONS:
-            fastest = min(FIXED, key=lambda c, d=d: m.seconds(case_name(c, d)))
-            row[f"fastest_fixed_{d}"] = fastest
-            row[f"fastest_over_planned_{d}"] = m.ratio(case_name(fastest, d),
-                                                       case_name("planned", d))
-        nexts = {case: statistics.median(times) if times else None
-                 for case, times in point.next_call.items()}
-        for c in COUNTS:
-            for d in CONDITIONS:
-                row[f"{c} {d} next call (s)"] = nexts[case_name(c, d)]
+            row[f"fastest_fixed_{d}"], row[f"fastest_over_planned_{d}"] = (
+                _fastest_over_planned(m.seconds, d))
+        row.update({f"{c} {d} next call (s)": nexts[case_name(c, d)]
+                    for c in COUNTS for d in CONDITIONS})
         for d in CONDITIONS:
-            fastest = min(FIXED, key=lambda c, d=d: nexts[case_name(c, d)] or math.inf)
-            row[f"fastest_over_planned_{d}_next_call"] = ratio(nexts[case_name(fastest, d)],
-                                                               nexts[case_name("planned", d)])
+            row[f"fastest_over_planned_{d}_next_call"] = _fastest_over_planned(nexts.get, d)[1]
         out.append(row)
     return out
 
