@@ -45,7 +45,14 @@ from comparisons.tooling.bench.harness import (
     timed_forward_backward,
     weighted_instance,
 )
-from comparisons.tooling.bench.passes import GAIN_PASS, INDEX_STREAM, gain_pass, index_stream
+from comparisons.tooling.bench.passes import (
+    GAIN_PASS,
+    INDEX_STREAM,
+    SCATTER_PASS,
+    gain_pass,
+    index_stream,
+    scatter_pass,
+)
 from comparisons.tooling.bench.sparse import (
     dcsg_entry_passes,
     dcsg_step_changes,
@@ -83,7 +90,8 @@ FLAT_COSTS = ((0.0, 20.0), (0.0, 0.5))  # U(low, high), not tied to the values
 FLAT_CASES = {case: CASES[case] for case in ("csg", "dcsg forward + backward", TRAIN)}
 UNIT = Case(spmv_case)  # every part's SpMV unit, in the same rounds as its cases
 # the floor table's cost of one pass (.passes), beside the unit in the D-CSG parts
-PASS_CASES = {GAIN_PASS: Case(gain_pass), INDEX_STREAM: Case(index_stream)}
+PASS_CASES = {GAIN_PASS: Case(gain_pass), SCATTER_PASS: Case(scatter_pass),
+              INDEX_STREAM: Case(index_stream)}
 ROUNDS = {"": "b3_repeats"}  # every size's cases in the same rounds (Part.together)
 PROFILED = "dcsg torch path forward + backward"  # the fused path is one opaque call
 
@@ -221,12 +229,18 @@ def _floor_row(m: Measured, instance: str) -> dict[str, Any]:
     passes = dcsg_entry_passes(setting.problem, setting.w)
     spmv = _in_spmv(m, FLOORED)
     unit = m.seconds(SPMV)
-    gain, stream = (in_spmv(m.seconds(case), unit) for case in (GAIN_PASS, INDEX_STREAM))
+    gain, scatter, stream = (in_spmv(m.seconds(case), unit)
+                             for case in (GAIN_PASS, SCATTER_PASS, INDEX_STREAM))
+    measured = None  # each pass at its kind's bare cost, a store at the cheaper of the two
+    if gain is not None and scatter is not None:
+        measured = (passes["read_passes"] * gain + passes["add_passes"] * scatter
+                    + passes["store_passes"] * min(gain, scatter))
     return {"instance": instance, "n": m.instance.fields["n"],
             "nnz": m.instance.fields["nnz"], **passes, **spmv,
-            "gain_pass_spmv": gain, "index_stream_spmv": stream,
+            "gain_pass_spmv": gain, "scatter_pass_spmv": scatter, "index_stream_spmv": stream,
             # the floor if every pass cost no more than one bare gain pass
             "floor_at_gain_pass_spmv": None if gain is None else passes["passes"] * gain,
+            "floor_at_pass_costs_spmv": measured,
             "spmv_per_pass": ratio(spmv["spmv_units"], passes["passes"]),
             "forward_spmv_per_pass": ratio(spmv["forward_spmv_units"],
                                            passes["forward_passes"]),
@@ -346,7 +360,12 @@ NOTES = (
     "element's exact gain summed once by the compiled kernels' own loop over a float32 "
     "table, 'index stream' the same rows' index reads alone (bench.passes), both timed in "
     "the same rounds as the unit. 'floor at one gain pass each' is the floor's passes at "
-    "that cost: what an exact kernel would take if none of its passes wrote anything.",
+    "that cost: what an exact kernel would take if none of its passes wrote anything. "
+    "'one scatter pass' adds every element's value into a float32 table at its targets in "
+    "the same loop; 'floor at bare pass costs' prices each pass by what it does at its "
+    "random targets: reads (the forward's gains, the backward's product) at one gain "
+    "pass, adds (the backward's spread, the forward's update of a P) at one scatter pass, "
+    "the backward's undo (stores) at the cheaper of the two.",
 )
 
 B3 = Benchmark(

@@ -1,7 +1,7 @@
 """What one pass over the incidence costs on this machine, for B3's floor table.
 
 D-CSG's floor (:func:`.sparse.dcsg_entry_passes`) counts passes over the incidence; what a
-pass costs bounds what any kernel that makes them can reach. Two passes are timed here,
+pass costs bounds what any kernel that makes them can reach. Three passes are timed here,
 compiled (numba), over the function's own layout (:meth:`relax.WeightedCoverage.
 coverage_layout`), in the same rounds as the SpMV unit:
 
@@ -10,6 +10,9 @@ coverage_layout`), in the same rounds as the SpMV unit:
   the compiled kernels' loop and flags (reassociated sums, so LLVM may vectorize), which
   every D-CSG pass runs in some form (the scatter and the undo add writes to it). It is
   written out here, as the bench reads the library's public API only;
+* ``scatter pass``: every element's value added into a float32 table at its targets
+  (``dP_u += dz_j``, the backward's spread, in the kernels' loop): the passes that write
+  at random targets (the backward's spread, the forward's update of ``a P``);
 * ``index stream``: the same rows' target indices summed and nothing else: the memory
   traffic a pass cannot avoid, its bandwidth floor.
 """
@@ -22,9 +25,11 @@ import numpy as np
 
 from comparisons.tooling.bench.harness import Phases, Run, Setting, clock
 
-__all__ = ["GAIN_PASS", "INDEX_STREAM", "gain_pass", "index_stream"]
+__all__ = ["GAIN_PASS", "INDEX_STREAM", "SCATTER_PASS", "gain_pass", "index_stream",
+           "scatter_pass"]
 
 GAIN_PASS = "one gain pass (the kernels' loop)"
+SCATTER_PASS = "one scatter pass (the kernels' loop)"
 INDEX_STREAM = "index stream alone"
 
 try:
@@ -40,6 +45,13 @@ if numba is not None:
             for q in range(e_ptr[j], e_ptr[j + 1]):
                 acc += table[e_tgt[q]]
             out[j] = acc
+
+    @numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+    def _scatter_pass(e_ptr: Any, e_tgt: Any, values: Any, table: Any) -> None:
+        for j in range(values.shape[0]):
+            step = values[j]
+            for q in range(e_ptr[j], e_ptr[j + 1]):
+                table[e_tgt[q]] += step
 
     @numba.njit(cache=True, nogil=True)
     def _index_stream(e_ptr: Any, e_tgt: Any, out: Any) -> None:
@@ -68,6 +80,19 @@ def gain_pass(setting: Setting) -> Run | None:
     table = layout.weights.astype(np.float32)  # a P at P = 1
     out = np.empty(f.n, np.float64)
     return _timed(lambda: _gain_pass(layout.e_ptr, layout.e_tgt, table, out))
+
+
+def scatter_pass(setting: Setting) -> Run | None:
+    """One compiled pass adding each element's value into a float32 table at its targets
+    (``None`` without numba or a coverage layout). The values are tiny (``1e-30``), so
+    the table, which is never cleared, keeps its scale over the rounds."""
+    f = setting.problem.f
+    if numba is None or not f.has_coverage_layout:
+        return None
+    layout = f.coverage_layout()
+    table = np.zeros(layout.weights.shape[0], np.float32)
+    values = np.full(f.n, 1e-30, np.float64)
+    return _timed(lambda: _scatter_pass(layout.e_ptr, layout.e_tgt, values, table))
 
 
 def index_stream(setting: Setting) -> Run | None:

@@ -171,14 +171,16 @@ def _b3_spmv_tables(result: dict[str, Any]) -> list[tuple[list[str], list[list[A
                         "moved per step", "forward (passes)", "backward (passes)",
                         "floor (passes)", "measured (SpMV)", "SpMV per pass",
                         "forward SpMV per pass", "backward SpMV per pass",
-                        "one gain pass (SpMV)", "index stream (SpMV)",
-                        "floor at one gain pass each (SpMV)"],
+                        "one gain pass (SpMV)", "one scatter pass (SpMV)",
+                        "index stream (SpMV)", "floor at one gain pass each (SpMV)",
+                        "floor at bare pass costs (SpMV)"],
                        [[r["instance"], r["n"], r["nnz"], r["support_mean"], r["reach_mean"],
                          r["moved_mean"], r["forward_passes"], r["backward_passes"],
                          r["passes"], r["spmv_units"], r["spmv_per_pass"],
                          r["forward_spmv_per_pass"], r["backward_spmv_per_pass"],
-                         r["gain_pass_spmv"], r["index_stream_spmv"],
-                         r["floor_at_gain_pass_spmv"]]
+                         r["gain_pass_spmv"], r.get("scatter_pass_spmv"),
+                         r["index_stream_spmv"], r["floor_at_gain_pass_spmv"],
+                         r.get("floor_at_pass_costs_spmv")]
                         for r in floors]))
     return tables
 

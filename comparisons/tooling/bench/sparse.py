@@ -141,7 +141,10 @@ def dcsg_entry_passes(problem: Any, w: torch.Tensor) -> dict[str, float]:
         backward = sum_t (|T(S_t)| + |T(V_t)| + |T(M_t)|) / nnz.
 
     A pass reads each of its entries' target indices at least once, as one SpMV over the
-    same incidence does, so these bound what per-step exact kernels can reach."""
+    same incidence does, so these bound what per-step exact kernels can reach. The same
+    passes are also split by what they do at their random targets: read (``S_t`` forward,
+    ``V_t`` backward), add (``S_t`` backward, ``M_t`` forward) and store (``M_t``
+    backward)."""
     moved, support = _step_masks(problem, w)
     lengths = torch.from_numpy(np.diff(sp.csr_array(problem.f.matrix()).indptr)).to(DTYPE)
     nnz = float(lengths.sum())
@@ -157,11 +160,16 @@ def dcsg_entry_passes(problem: Any, w: torch.Tensor) -> dict[str, float]:
     def mean(masks: list[torch.Tensor]) -> float:
         return statistics.fmean(float(m.sum()) for m in masks)
 
-    forward = entries(support) + entries(moved)
-    backward = entries(support) + entries(reach) + entries(moved)
+    spread, read, move = entries(support), entries(reach), entries(moved)
+    forward = spread + move
+    backward = spread + read + move
     return {"support_mean": mean(support), "reach_mean": mean(reach),
             "moved_mean": mean(moved), "forward_passes": forward,
-            "backward_passes": backward, "passes": forward + backward}
+            "backward_passes": backward, "passes": forward + backward,
+            # by kind: reads at random targets (the forward's gains of S_t, the backward's
+            # product over V_t), adds into them (the backward's spread over S_t, the
+            # forward's update over M_t), plain stores (the backward's undo over M_t)
+            "read_passes": spread + read, "add_passes": spread + move, "store_passes": move}
 
 
 def _expand_ranges(start: torch.Tensor, count: torch.Tensor

@@ -18,7 +18,7 @@ import torch
 
 from comparisons.tooling import bench
 from comparisons.tooling.bench import b3 as scale
-from comparisons.tooling.bench import definition, harness, sparse
+from comparisons.tooling.bench import definition, harness, passes, sparse
 
 ROOT = Path(__file__).resolve().parents[3]
 ENV = {**os.environ, "PYTHONWARNINGS": "ignore"}
@@ -164,6 +164,13 @@ def check_b3_spmv(b3: dict) -> None:
         # one pass's cost, timed beside the unit (no order asserted between timings)
         assert r["index_stream_spmv"] > 0 and r["gain_pass_spmv"] > 0
         assert r["floor_at_gain_pass_spmv"] == pytest.approx(r["passes"] * r["gain_pass_spmv"])
+        assert r["scatter_pass_spmv"] > 0
+        assert r["read_passes"] + r["add_passes"] + r["store_passes"] == pytest.approx(
+            r["passes"])
+        cheaper = min(r["gain_pass_spmv"], r["scatter_pass_spmv"])
+        assert r["floor_at_pass_costs_spmv"] == pytest.approx(
+            r["read_passes"] * r["gain_pass_spmv"] + r["add_passes"] * r["scatter_pass_spmv"]
+            + r["store_passes"] * cheaper)
 
 
 def check_b4_submodlib(b4: dict) -> None:
@@ -479,6 +486,26 @@ def test_dcsg_step_changes_match_a_plain_loop() -> None:
     assert changes["targets_changed_mean_fraction"] == pytest.approx(np.mean(target_shares))
 
 
+@pytest.mark.skipif(passes.numba is None, reason="needs numba")
+def test_bare_passes_compute_what_they_time() -> None:
+    """The floor's bare passes do the work they stand for: the gain pass sums each row's
+    table values (A t), the scatter pass adds each row's value at its targets (A^T v)."""
+    f, _, _ = harness.b3_instance(50, 300, 900)
+    layout = f.coverage_layout()
+    dense = np.zeros((f.n, layout.weights.shape[0]))
+    for j in range(f.n):
+        dense[j, layout.e_tgt[layout.e_ptr[j]:layout.e_ptr[j + 1]]] = 1.0
+    rng = np.random.default_rng(0)
+    table = rng.random(layout.weights.shape[0]).astype(np.float32)
+    out = np.empty(f.n)
+    passes._gain_pass(layout.e_ptr, layout.e_tgt, table, out)
+    np.testing.assert_allclose(out, dense @ table.astype(np.float64), rtol=1e-12)
+    values = rng.random(f.n)
+    spread = np.zeros(layout.weights.shape[0], np.float32)
+    passes._scatter_pass(layout.e_ptr, layout.e_tgt, values, spread)
+    np.testing.assert_allclose(spread, dense.T @ values, rtol=1e-5)
+
+
 def test_dcsg_entry_passes_match_a_plain_loop() -> None:
     from solvers import Problem
     from solvers.dcsg import unroll
@@ -489,7 +516,7 @@ def test_dcsg_entry_passes_match_a_plain_loop() -> None:
     passes = sparse.dcsg_entry_passes(problem, w)
     lengths = (f.matrix().toarray() != 0).sum(axis=1)  # |T_j|
     nnz = lengths.sum()
-    forward = backward = 0.0
+    forward = backward = reads = adds = stores = 0.0
     seen = np.zeros(f.n, dtype=bool)
     supports, reached = [], []
     for step in range(problem.budget):
@@ -501,12 +528,17 @@ def test_dcsg_entry_passes_match_a_plain_loop() -> None:
         moved = ((1 - s) != (1 - s_next)).numpy()
         forward += (lengths[support].sum() + lengths[moved].sum()) / nnz
         backward += (lengths[support].sum() + lengths[seen].sum() + lengths[moved].sum()) / nnz
+        reads += (lengths[support].sum() + lengths[seen].sum()) / nnz  # gains, product
+        adds += (lengths[support].sum() + lengths[moved].sum()) / nnz  # spread, update
+        stores += lengths[moved].sum() / nnz  # the undo
         supports.append(support.sum())
         reached.append(seen.sum())
         seen |= support
     assert passes["forward_passes"] == pytest.approx(forward)
     assert passes["backward_passes"] == pytest.approx(backward)
     assert passes["passes"] == pytest.approx(forward + backward)
+    assert (passes["read_passes"], passes["add_passes"], passes["store_passes"]) == (
+        pytest.approx(reads), pytest.approx(adds), pytest.approx(stores))
     assert passes["support_mean"] == pytest.approx(np.mean(supports))
     assert passes["reach_mean"] == pytest.approx(np.mean(reached))
     assert 0 < passes["moved_mean"] <= passes["support_mean"]
