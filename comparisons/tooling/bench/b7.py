@@ -15,12 +15,14 @@ counts the policy planned in either condition (the most frequent over the rounds
 case's time, the planned time beside the busy process over its idle time, and the faster
 fixed count's time over the planned one's in either condition.
 
-The timed call is the first after the neighbour's change (and the settle). Each visit
-then makes one more call in the same state, reported beside it as the "next call". The
-first call carries transients that depend on the cases run just before it (libgomp's
-workers still spinning after a two-thread case, a neighbour that has just started); the
-next call, after the solver's own call, shows what a loop of calls meets once they have
-passed.
+The timed call is the first after the neighbour's change (and the settle). Every visit
+starts from the same history: one untimed call at one thread with the policy off, on the
+idle machine (:func:`_reset`), so no case inherits the one before it. Without it the
+first call after a two-thread case ran about 10% slower whatever its own count (in B7's
+order "planned, busy" follows "planned, idle"; with "1 thread, busy" moved behind a
+two-thread case, the penalty moved with it), with no worker running during the call.
+Each visit then makes one more call in the same state, reported beside it as the "next
+call": what a loop of calls meets once the neighbour's change is no longer news.
 """
 
 from __future__ import annotations
@@ -71,10 +73,9 @@ COUNTS = {"1 thread": 1, "all threads": None, "planned": None}  # None: os.cpu_c
 FIXED = ("1 thread", "all threads")  # the counts run with the policy off
 CONDITIONS = ("idle", "busy")
 OFF = 1 << 62  # threads_min_entries past every point: the policy plans nothing
-# Before each case's clock starts: the busy loop is running, and OpenMP workers that the
-# last case left spinning (libgomp spins milliseconds after a parallel region, a third
-# runnable thread beside the busy loop) have gone to sleep, so no case inherits the
-# previous one's threads.
+# Before each case's clock starts: the busy loop is running, and OpenMP workers that a
+# parallel region left spinning (libgomp spins milliseconds after one, a third runnable
+# thread beside the busy loop) have gone to sleep.
 SETTLE = 0.02
 
 
@@ -162,6 +163,20 @@ def case_name(count: str, condition: str) -> str:
     return f"{count}, {condition}"
 
 
+def _reset(run: Run, f: Any) -> None:
+    """One untimed call at one thread with the policy off, on the idle machine (the busy
+    process is stopped between cases): the same history before every visit, whichever
+    case ran last (its threads, the cores its data sits on)."""
+    before, policy = torch.get_num_threads(), f.tuning
+    torch.set_num_threads(1)
+    f.tuning = dataclasses.replace(policy, threads_min_entries=OFF)
+    try:
+        run()
+    finally:
+        f.tuning = policy
+        torch.set_num_threads(before)
+
+
 def _case(count: str, condition: str) -> Case:
     def make(point: Point) -> Run:
         from relax.threads import threads_for
@@ -178,6 +193,7 @@ def _case(count: str, condition: str) -> Case:
 
         def timed() -> dict[str, float]:
             before, policy = torch.get_num_threads(), f.tuning
+            _reset(run, f)
             torch.set_num_threads(threads)
             if count in FIXED:
                 f.tuning = dataclasses.replace(policy, threads_min_entries=OFF)
