@@ -662,3 +662,32 @@ def test_b7_waits_for_its_neighbour_to_stop_and_never_hangs() -> None:
     finally:
         spinner.kill()
         spinner.wait()
+
+
+def test_b7_reset_runs_one_thread_with_the_policy_off_and_restores_both() -> None:
+    """Every B7 visit starts with one call at one thread, the plan off (threads_min_entries
+    past every point); the caller's count and the function's tuning come back after it,
+    also when the call raises."""
+    from comparisons.tooling.bench import b7
+
+    f, _, _ = harness.b3_instance(30, 90, 300)
+    policy, threads = f.tuning, torch.get_num_threads()
+    seen = []
+
+    def run() -> dict[str, float]:
+        seen.append((torch.get_num_threads(), f.tuning.threads_min_entries))
+        return {}
+
+    def failing() -> dict[str, float]:
+        raise RuntimeError("boom")
+
+    try:
+        torch.set_num_threads(2)
+        b7._reset(run, f)
+        assert seen == [(1, b7.OFF)]
+        assert (torch.get_num_threads(), f.tuning) == (2, policy)
+        with pytest.raises(RuntimeError, match="boom"):
+            b7._reset(failing, f)
+        assert (torch.get_num_threads(), f.tuning) == (2, policy)
+    finally:
+        torch.set_num_threads(threads)
