@@ -14,10 +14,10 @@ one thread below ``tuning.threads_unprobed_entries`` and with the caller's count
 on.
 
 What the plan cannot remove: after the caller's own parallel work, libgomp's workers
-spin for milliseconds before they sleep, and a call cut to the free core shares it with
-them meanwhile (B7's first-call table; ``OMP_WAIT_POLICY=PASSIVE`` avoids the spin). The
-next call, after the solver's own one-thread call, runs as one thread does (B7's
-next-call table).
+spin for milliseconds before they sleep, and a call cut to the free core right after it
+shares the core with them meanwhile (``OMP_WAIT_POLICY=PASSIVE`` avoids the spin). B7,
+which starts each case from the same one-thread history, times the planned count beside
+a busy process within its 10% target of one thread, on the first call and the next.
 
 The thread count is process-wide state (``torch.set_num_threads``): it is restored after
 the call, and two calls from different Python threads may see each other's setting for
