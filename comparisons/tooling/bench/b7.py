@@ -163,18 +163,27 @@ def case_name(count: str, condition: str) -> str:
     return f"{count}, {condition}"
 
 
+@contextlib.contextmanager
+def _threads(f: Any, count: int, plan: bool) -> Iterator[None]:
+    """The block at ``count`` intra-op threads, with ``f``'s thread policy on (``plan``)
+    or off (``threads_min_entries`` past every point); both restored after it."""
+    before, policy = torch.get_num_threads(), f.tuning
+    torch.set_num_threads(count)
+    if not plan:
+        f.tuning = dataclasses.replace(policy, threads_min_entries=OFF)
+    try:
+        yield
+    finally:
+        f.tuning = policy
+        torch.set_num_threads(before)
+
+
 def _reset(run: Run, f: Any) -> None:
     """One untimed call at one thread with the policy off, on the idle machine (the busy
     process is stopped between cases): the same history before every visit, whichever
     case ran last (its threads, the cores its data sits on)."""
-    before, policy = torch.get_num_threads(), f.tuning
-    torch.set_num_threads(1)
-    f.tuning = dataclasses.replace(policy, threads_min_entries=OFF)
-    try:
+    with _threads(f, 1, plan=False):
         run()
-    finally:
-        f.tuning = policy
-        torch.set_num_threads(before)
 
 
 def _case(count: str, condition: str) -> Case:
@@ -192,27 +201,22 @@ def _case(count: str, condition: str) -> Case:
         entries = point.w.shape[0] * f.entries
 
         def timed() -> dict[str, float]:
-            before, policy = torch.get_num_threads(), f.tuning
             _reset(run, f)
-            torch.set_num_threads(threads)
-            if count in FIXED:
-                f.tuning = dataclasses.replace(policy, threads_min_entries=OFF)
-            if condition == "busy":
-                _Busy.signal(signal.SIGCONT)
-            time.sleep(SETTLE)
-            try:
-                if count == "planned":  # the reading the solver call will reuse
-                    point.planned[condition].append(
-                        threads_for(entries, f.tuning, threads) or threads)
-                first = run()
-                again = run()  # the neighbour's change is no longer news
-                point.next_call[case_name(count, condition)].append(sum(again.values()))
-                return first
-            finally:
+            with _threads(f, threads, plan=count not in FIXED):
                 if condition == "busy":
-                    _Busy.signal(signal.SIGSTOP)
-                f.tuning = policy
-                torch.set_num_threads(before)
+                    _Busy.signal(signal.SIGCONT)
+                time.sleep(SETTLE)
+                try:
+                    if count == "planned":  # the reading the solver call will reuse
+                        point.planned[condition].append(
+                            threads_for(entries, f.tuning, threads) or threads)
+                    first = run()
+                    again = run()  # the neighbour's change is no longer news
+                    point.next_call[case_name(count, condition)].append(sum(again.values()))
+                    return first
+                finally:
+                    if condition == "busy":
+                        _Busy.signal(signal.SIGSTOP)
         return timed
     return Case(make)
 

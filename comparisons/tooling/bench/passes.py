@@ -70,15 +70,19 @@ def _timed(step: Any) -> Run:
     return run
 
 
+def _layout(setting: Setting) -> Any:
+    """``setting``'s coverage layout, ``None`` without numba or a coverage layout."""
+    f = setting.problem.f
+    return f.coverage_layout() if numba is not None and f.has_coverage_layout else None
+
+
 def gain_pass(setting: Setting) -> Run | None:
     """One compiled pass of exact gains over ``setting``'s layout (``None`` without
     numba or a coverage layout)."""
-    f = setting.problem.f
-    if numba is None or not f.has_coverage_layout:
+    if (layout := _layout(setting)) is None:
         return None
-    layout = f.coverage_layout()
     table = layout.weights.astype(np.float32)  # a P at P = 1
-    out = np.empty(f.n, np.float64)
+    out = np.empty(setting.problem.f.n, np.float64)
     return _timed(lambda: _gain_pass(layout.e_ptr, layout.e_tgt, table, out))
 
 
@@ -86,20 +90,16 @@ def scatter_pass(setting: Setting) -> Run | None:
     """One compiled pass adding each element's value into a float32 table at its targets
     (``None`` without numba or a coverage layout). The values are tiny (``1e-30``), so
     the table, which is never cleared, keeps its scale over the rounds."""
-    f = setting.problem.f
-    if numba is None or not f.has_coverage_layout:
+    if (layout := _layout(setting)) is None:
         return None
-    layout = f.coverage_layout()
     table = np.zeros(layout.weights.shape[0], np.float32)
-    values = np.full(f.n, 1e-30, np.float64)
+    values = np.full(setting.problem.f.n, 1e-30, np.float64)
     return _timed(lambda: _scatter_pass(layout.e_ptr, layout.e_tgt, values, table))
 
 
 def index_stream(setting: Setting) -> Run | None:
     """The same rows' index reads alone (``None`` without numba or a coverage layout)."""
-    f = setting.problem.f
-    if numba is None or not f.has_coverage_layout:
+    if (layout := _layout(setting)) is None:
         return None
-    layout = f.coverage_layout()
-    out = np.empty(f.n, np.int64)
+    out = np.empty(setting.problem.f.n, np.int64)
     return _timed(lambda: _index_stream(layout.e_ptr, layout.e_tgt, out))
